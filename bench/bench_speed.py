@@ -92,9 +92,11 @@ def main() -> None:
 
     stages = sorted({k for r in rows.values() for k in r if k not in ("n", "total", "wall/inst")})
     learned = "paper-size DCP-MN, random weights" if args.checkpoint is None else str(ckpt)
+    precision = methods["dcp-mn+icp"].method.precision
     print(
         f"{ds.name}/{split}: {rows['ransac+icp']['n']} instances; torch {torch.__version__}, "
-        f"{torch.get_num_threads()} threads; learned: {learned}, hypotheses {args.hypotheses}"
+        f"{torch.get_num_threads()} threads, {precision} transformer; learned: {learned}, "
+        f"hypotheses {args.hypotheses}"
     )
     print("| method | " + " | ".join(stages) + " | total (median) | wall / instance |")
     print("|---" * (len(stages) + 3) + "|")
@@ -106,6 +108,7 @@ def main() -> None:
         f"ratio ransac+icp / dcp-mn+icp: median total {a['total'] / b['total']:.2f}×, "
         f"wall {a['wall/inst'] / b['wall/inst']:.2f}×"
     )
+    print(f"median total ms: ransac+icp {a['total']:.1f}, dcp-mn+icp {b['total']:.1f}")
 
 
 if __name__ == "__main__":

@@ -22,6 +22,7 @@ import argparse
 import json
 import os
 import platform
+import re
 import shutil
 import statistics
 import subprocess
@@ -391,9 +392,14 @@ def commit() -> str:
 
 
 def targets_met(
-    tables: dict[str, list[Row]], ablation: list[Row], subset: list[Row], timing: dict[str, float | None]
+    tables: dict[str, list[Row]],
+    ablation: list[Row],
+    subset: list[Row],
+    timing: dict[str, float | None],
+    speed: dict[str, str],
 ) -> list[str]:
-    """The issue's targets, checked on the numbers of this run (PPF only on its subset)."""
+    """The issue's targets, checked on the numbers of this run (PPF only on its subset); speed: the
+    speed sections' printed text by title."""
     out = []
 
     def ar(r: Row | None) -> float | None:
@@ -431,14 +437,31 @@ def targets_met(
     if a and b:
         out.append(
             f"- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) {a:.0f} ms vs "
-            f"RANSAC+ICP {b:.0f} ms (ratio {a / b:.2f}) → {'met' if a < b else 'NOT met'}; "
-            "paper-size network: see Speed"
+            f"RANSAC+ICP {b:.0f} ms (ratio {a / b:.2f}) → {'met' if a < b else 'NOT met'}"
         )
+    for title, text in speed.items():
+        m = SPEED_LINE.search(text)
+        if m:
+            ours, theirs = float(m["ours"]), float(m["theirs"])
+            out.append(
+                f"- per-instance time, paper-size DCP-MN+ICP (1 hypothesis) vs RANSAC+ICP, "
+                f"{title.split(' — ')[1].split(' (')[0]}: {ours:.0f} vs {theirs:.0f} ms (median total) → "
+                f"{'met' if ours < theirs else 'NOT met'}"
+            )
     return out
 
 
+SPEED_LINE = re.compile(r"median total ms: ransac\+icp (?P<theirs>[\d.]+), dcp-mn\+icp (?P<ours>[\d.]+)")
+
+
+SPEED_TITLE = "Speed: paper-size DCP-MN vs RANSAC+ICP"
 EXTRA_SECTIONS = (
-    ("Speed: paper-size DCP-MN vs RANSAC+ICP (same run, same instances)", "bench/bench_speed.py", []),
+    (f"{SPEED_TITLE} — LM-O (same run, same instances)", "bench/bench_speed.py", []),
+    (
+        f"{SPEED_TITLE} — YCB-V (same run, same instances)",
+        "bench/bench_speed.py",
+        ["--root", "../shared/data/ycbv-real/ycbv", "--split", "train_real", "--all"],  # from ROOT
+    ),
     (
         "Metrics throughput (`posereg evaluate`)",
         "bench/bench_metrics.py",
@@ -467,6 +490,8 @@ def write_report(
     timing: dict[str, float | None],
     wall: float,
 ) -> None:
+    extras = {title: _run_script(script, extra) for title, script, extra in EXTRA_SECTIONS}
+    speed = {title: text for title, text in extras.items() if title.startswith(SPEED_TITLE)}
     reading = "<!-- reading -->\n_(no reading yet)_\n<!-- /reading -->"
     if path.is_file():
         text = path.read_text()
@@ -494,7 +519,7 @@ def write_report(
         "",
         "## Targets",
         "",
-        *(targets_met(tables, ablation, subset, timing) or ["- (not enough rows to check)"]),
+        *(targets_met(tables, ablation, subset, timing, speed) or ["- (not enough rows to check)"]),
         "",
     ]
     for name, rows in tables.items():
@@ -547,7 +572,7 @@ def write_report(
             "",
             f"`python {script} {' '.join(extra)}`:",
             "",
-            _run_script(script, extra),
+            extras[title],
         ]
     with atomic_write(path) as f:
         f.write("\n".join(parts) + "\n")

@@ -9,12 +9,14 @@ than 2 (oversubscription), and two runs (MN and batch) then train side by side u
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
 
 import torch
 
+from posereg.data.augment import RotationSchedule
 from posereg.data.cache import load_cache
 from posereg.training import make_config, train
 
@@ -30,10 +32,19 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
     ap.add_argument("--iterations", type=int, default=None, help="override the preset (extends --resume)")
+    ap.add_argument("--nll-balance", type=float, default=None, help="weight of matched pairs in the NLL")
+    ap.add_argument(
+        "--rotation", default=None, metavar="START,END,RAMP", help="relative-rotation curriculum override"
+    )
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     cache = load_cache(a.cache)
-    config = make_config(a.preset, norm=a.norm, seed=a.seed, iterations=a.iterations)
+    config = make_config(
+        a.preset, norm=a.norm, seed=a.seed, iterations=a.iterations, nll_balance=a.nll_balance
+    )
+    if a.rotation:
+        start, end, ramp = (float(v) for v in a.rotation.split(","))
+        config = dataclasses.replace(config, rotation=RotationSchedule(start, end, int(ramp)))
     t0 = time.time()
 
     def report(d: dict) -> None:

@@ -8,20 +8,33 @@ import torch
 from posereg.models.kabsch import weighted_kabsch
 
 
-def nll_loss(log_p: torch.Tensor, src_to_tgt: torch.Tensor, tgt_to_src: torch.Tensor) -> torch.Tensor:
+def nll_loss(
+    log_p: torch.Tensor, src_to_tgt: torch.Tensor, tgt_to_src: torch.Tensor, balance: float | None = None
+) -> torch.Tensor:
     """L = −Σ M̄ log P̄ / Σ M̄ over the GT assignment M̄ (matched pairs + unmatched points in the bins).
 
     log_p: (B, M+1, N+1); src_to_tgt: (B, M) long, target index or N (bin); tgt_to_src: (B, N) long,
     source index or M (bin). A matched pair appears in both vectors but counts once.
+
+    balance: None is the paper's plain mean. With a partial target most of M̄ is bins (≈ 75 % of the
+    source rows are unmatched), so that mean rewards sending everything to the bins; ``balance`` b weights
+    the mean over matched pairs by b and the mean over bin entries by 1 − b (glue-factory's
+    ``nll_balancing``, 0.5 there).
     """
     B, M1, N1 = log_p.shape
     M, N = M1 - 1, N1 - 1
     rows = torch.gather(log_p[:, :M, :], 2, src_to_tgt[..., None]).squeeze(-1)  # (B, M): pairs + bin column
     unmatched_cols = tgt_to_src == M  # (B, N)
     cols = log_p[:, M, :N]  # (B, N): bin row
-    total = rows.sum() + (cols * unmatched_cols).sum()
-    count = M * B + unmatched_cols.sum()
-    return -total / count
+    if balance is None:
+        total = rows.sum() + (cols * unmatched_cols).sum()
+        count = M * B + unmatched_cols.sum()
+        return -total / count
+    matched = src_to_tgt < N  # (B, M)
+    pos = (rows * matched).sum() / matched.sum().clamp_min(1)
+    n_neg = (~matched).sum() + unmatched_cols.sum()
+    neg = ((rows * ~matched).sum() + (cols * unmatched_cols).sum()) / n_neg.clamp_min(1)
+    return -(balance * pos + (1.0 - balance) * neg)
 
 
 def soft_pose(

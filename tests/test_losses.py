@@ -18,6 +18,14 @@ def test_nll_equals_hand_computed_value():
     assert math.isclose(float(nll_loss(P.log(), s2t, t2s)), want, rel_tol=1e-6)
 
 
+def test_balanced_nll_equals_hand_computed_value():
+    # same case: one matched pair (P = 0.6), two bin entries (source 1 → bin 0.6, bin → target 0 0.7)
+    P = torch.tensor([[[0.1, 0.6, 0.3], [0.2, 0.2, 0.6], [0.7, 0.2, 0.1]]])  # (1, 3, 3)
+    s2t, t2s = torch.tensor([[1, 2]]), torch.tensor([[2, 0]])
+    want = -(0.8 * math.log(0.6) + 0.2 * (math.log(0.6) + math.log(0.7)) / 2)
+    assert math.isclose(float(nll_loss(P.log(), s2t, t2s, balance=0.8)), want, rel_tol=1e-6)
+
+
 def test_nll_gradient_pushes_towards_the_truth():
     scores = torch.zeros(1, 3, 3, requires_grad=True)
     loss = nll_loss(

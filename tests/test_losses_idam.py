@@ -63,9 +63,16 @@ def test_idam_loss_sums_iterations_and_rewards_the_true_match():
 
     def output(scores: list[torch.Tensor], logits: list[torch.Tensor]) -> IDAMOutput:
         return IDAMOutput(
-            src_idx=torch.arange(K)[None], tgt_idx=torch.arange(L)[None], sig_src=torch.zeros(B, K),
-            sig_tgt=torch.zeros(B, L), scores=scores, weight_logits=logits, weights=torch.full((B, K), 1 / K),
-            corr=torch.arange(K)[None], R=torch.eye(3)[None], t=torch.zeros(B, 3),
+            src_idx=torch.arange(K)[None],
+            tgt_idx=torch.arange(L)[None],
+            sig_src=torch.zeros(B, K),
+            sig_tgt=torch.zeros(B, L),
+            scores=scores,
+            weight_logits=logits,
+            weights=torch.full((B, K), 1 / K),
+            corr=torch.arange(K)[None],
+            R=torch.eye(3)[None],
+            t=torch.zeros(B, 3),
         )
 
     s = [torch.zeros(B, K, L, requires_grad=True) for _ in range(3)]

@@ -116,3 +116,19 @@ def test_cpu_threads_change_nothing_but_speed_and_are_restored(ckpt, obj):
     default = LearnedMethod(ckpt, device="cpu", threads=None).register(obj, y)
     assert np.allclose(one.R, default.R, atol=1e-5) and np.allclose(one.t, default.t, atol=1e-3)
     assert np.array_equal(one.matches, default.matches)
+
+
+def test_precision_option(ckpt, obj):
+    """fp32 leaves the network alone; bf16 rounds only the transformer; bad values are a clear error."""
+    y = _target(obj, random_rotation(np.random.default_rng(6)), np.array([0, 0, 800.0]), seed=6)
+    fp32 = LearnedMethod(ckpt, device="cpu", precision="fp32")
+    bf16 = LearnedMethod(ckpt, device="cpu", precision="bf16")
+    assert fp32.model.transformer.final_norm.weight.dtype == torch.float32
+    assert bf16.model.transformer.final_norm.weight.dtype == torch.bfloat16
+    a, b = fp32.register(obj, y), bf16.register(obj, y)
+    assert np.isfinite(b.R).all() and abs(np.linalg.det(b.R) - 1) < 1e-6 and np.isfinite(b.t).all()
+    assert abs(a.fitness - b.fitness) < 0.2  # same network up to rounding: similar alignment quality
+    with pytest.raises(PoseregError, match="precision"):
+        LearnedMethod(ckpt, device="cpu", precision="half")
+    with pytest.raises(PoseregError, match="threads"):
+        LearnedMethod(ckpt, device="cpu", threads=0)

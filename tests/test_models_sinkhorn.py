@@ -48,7 +48,7 @@ def test_softmax_matcher_columns_are_distributions():
 
 
 def test_inference_path_equals_the_autograd_path():
-    """No-grad Sinkhorn (in place, clamped exp) = the autograd one, on a peaked map where exp underflows."""
+    """No-grad Sinkhorn (exp domain, absorption) = the autograd one, on a peaked map where exp underflows."""
     torch.manual_seed(0)
     M, N = 40, 30
     s = torch.randn(3, M, N) * 3.0
@@ -56,9 +56,21 @@ def test_inference_path_equals_the_autograd_path():
     ref = log_sinkhorn(s.clone().requires_grad_(), alpha=0.01, lam=0.5, iters=50).detach()  # (3, M+1, N+1)
     with torch.inference_mode():
         fast = log_sinkhorn(s, alpha=0.01, lam=0.5, iters=50)  # (3, M+1, N+1)
-    assert torch.allclose(fast, ref, atol=1e-5, rtol=0)
+    assert torch.allclose(fast, ref, atol=1e-3, rtol=1e-4)  # float32 rounding of log values ~ -120
     P, P_ref = fast.exp(), ref.exp()
+    assert torch.allclose(P, P_ref, atol=1e-4, rtol=0)
     assert torch.allclose(P.sum(2), P_ref.sum(2), atol=1e-4)  # rows (3, M+1)
     assert torch.allclose(P.sum(1), P_ref.sum(1), atol=1e-4)  # columns (3, N+1)
     assert torch.allclose(P.sum(1)[:, :N], torch.ones(3, N), atol=1e-4)
     assert torch.equal(P[:, :M, :N].argmax(1), P_ref[:, :M, :N].argmax(1))
+
+
+def test_inference_path_survives_huge_score_ranges():
+    """Scores spanning thousands of units (random paper-size weights) force absorptions; still = autograd."""
+    torch.manual_seed(1)
+    s = torch.randn(2, 60, 45) * 400.0  # (2, M, N): exp(Z) under- and overflows everywhere
+    ref = log_sinkhorn(s.clone().requires_grad_(), alpha=0.01, lam=0.5, iters=50).detach()
+    with torch.inference_mode():
+        fast = log_sinkhorn(s, alpha=0.01, lam=0.5, iters=50)
+    assert torch.isfinite(fast).all()
+    assert torch.allclose(fast.exp(), ref.exp(), atol=1e-3, rtol=0)  # a non-converging map: rounding grows

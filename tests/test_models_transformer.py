@@ -3,7 +3,7 @@
 import torch
 
 from posereg.models.config import ModelConfig
-from posereg.models.transformer import Transformer
+from posereg.models.transformer import Attention, Transformer
 
 CFG = ModelConfig(n_source=40, n_target=30, k=6, widths=(8, 8, 16, 16), emb_dims=16, heads=2, ff_dims=32)
 
@@ -27,3 +27,15 @@ def test_source_features_depend_on_the_target():
     a, _ = tr(fx, torch.randn(1, 16, 9))
     b, _ = tr(fx, torch.randn(1, 16, 9))
     assert not torch.allclose(a, b, atol=1e-4)
+
+
+def test_attention_equals_torch_multihead_attention():
+    """Same parameter names, same numbers as nn.MultiheadAttention (checkpoints of either load in both)."""
+    torch.manual_seed(0)
+    ref = torch.nn.MultiheadAttention(16, 2, batch_first=True).eval()
+    att = Attention(16, 2).eval()
+    assert set(att.state_dict()) == set(ref.state_dict())
+    att.load_state_dict(ref.state_dict())
+    q, kv = torch.randn(2, 7, 16), torch.randn(2, 5, 16)
+    expected = ref(q, kv, kv, need_weights=False)[0]  # (2, 7, 16)
+    assert torch.allclose(att(q, kv), expected, atol=1e-6)

@@ -73,8 +73,8 @@ def test_non_finite_steps_are_skipped_counted_and_never_saved(cache, tmp_path, m
     real = trainer_mod.compute_loss
     calls = {"n": 0}
 
-    def flaky(model, batch, loss_kind):
-        loss, out = real(model, batch, loss_kind)
+    def flaky(model, batch, config):
+        loss, out = real(model, batch, config)
         if model.training:
             calls["n"] += 1
             if calls["n"] in (2, 3):

@@ -24,6 +24,7 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
 
 
@@ -39,15 +40,6 @@ def bop_export(
         None, "--dataset", help="Dataset name: lm | lmo | tudl | ycbv | ... (default: root name)."
     ),
     split: str = typer.Option(None, "--split", help="Split (default: the dataset's test split)."),
-    method: str = typer.Option(
-        "dcp-mn", "--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp]."
-    ),
-    checkpoint: Path = typer.Option(None, "--checkpoint", help="Learned methods: RUN_DIR/best.pt."),
-    icp: bool = typer.Option(False, "--icp", help="Refine with Open3D ICP (20 mm)."),
-    icp_mode: str = typer.Option("point", "--icp-mode", help="ICP objective: point | plane."),
-    hypotheses: int = typer.Option(
-        None, "--hypotheses", help="Learned methods: 1 or 24 rotation hypotheses."
-    ),
     out: str = typer.Option(
         ..., "--out", help="Results CSV (a folder or PATH/: METHOD_DATASET-SPLIT.csv inside)."
     ),
@@ -60,26 +52,27 @@ def bop_export(
     workers: int = typer.Option(1, "--workers", help="Threads that read images and build target clouds."),
     batch_size: int = typer.Option(16, "--batch-size", help="Instances per batched registration call."),
     resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip images already in the CSV."),
-    device: str = typer.Option("auto", "--device", help="Learned methods: auto | cpu | cuda."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the cloud sampling and RANSAC."),
+    method: mo.Method = "dcp-mn",
+    checkpoint: mo.Checkpoint = None,
+    icp: mo.UseICP = False,
+    icp_mode: mo.ICPMode = "point",
+    hypotheses: mo.Hypotheses = None,
+    device: mo.Device = "auto",
+    precision: mo.Precision = "auto",
+    threads: mo.Threads = None,
+    seed: mo.Seed = 0,
 ) -> None:
     """Estimate every target of a BOP split and write a BOP19 results CSV (with per-image time)."""
     from posereg.bop.dataset import BopDataset
     from posereg.bop.results import method_file_name
-    from posereg.methods.registry import make_method
     from posereg.pipeline import export_dataset
 
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
-    meth = make_method(
-        method,
-        checkpoint=checkpoint,
-        icp=icp_mode if icp else None,
-        device=device,
-        seed=seed,
-        hypotheses=hypotheses,
-    )
+    meth = mo.MethodOptions(
+        method, checkpoint, icp, icp_mode, hypotheses, device, precision, threads, seed
+    ).build()
     out_csv = Path(out)
     if out.endswith(("/", os.sep)) or out_csv.is_dir():
         out_csv = out_csv / method_file_name(meth.name, ds.name, split)

@@ -15,6 +15,7 @@ from rich.table import Table
 
 from posereg.bop import io
 from posereg.bop.types import Camera
+from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import write_json
@@ -91,15 +92,6 @@ def register(
     depth_scale: float = typer.Option(
         None, "--depth-scale", help="mm per depth unit (default 1, or the camera's)."
     ),
-    method: str = typer.Option(
-        "dcp-mn", "--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp]."
-    ),
-    checkpoint: Path = typer.Option(None, "--checkpoint", help="Learned methods: RUN_DIR/best.pt."),
-    icp: bool = typer.Option(False, "--icp", help="Refine with Open3D ICP (20 mm)."),
-    icp_mode: str = typer.Option("point", "--icp-mode", help="ICP objective: point | plane."),
-    hypotheses: int = typer.Option(
-        None, "--hypotheses", help="Learned methods: 1 or 24 rotation hypotheses."
-    ),
     init: Path = typer.Option(None, "--init", help="Initial pose JSON (R, t mm), e.g. a previous --out."),
     erode: bool = typer.Option(False, "--erode", help="Erode the mask first (LM / LM-O protocol)."),
     out: Path = typer.Option(None, "--out", help="Write the pose as JSON here."),
@@ -107,11 +99,17 @@ def register(
     rgb: Path = typer.Option(
         None, "--rgb", help="Draw the overlay on this RGB image (default: coloured depth)."
     ),
-    device: str = typer.Option("auto", "--device", help="Learned methods: auto | cpu | cuda."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the cloud sampling and RANSAC."),
+    method: mo.Method = "dcp-mn",
+    checkpoint: mo.Checkpoint = None,
+    icp: mo.UseICP = False,
+    icp_mode: mo.ICPMode = "point",
+    hypotheses: mo.Hypotheses = None,
+    device: mo.Device = "auto",
+    precision: mo.Precision = "auto",
+    threads: mo.Threads = None,
+    seed: mo.Seed = 0,
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
-    from posereg.methods.registry import make_method
     from posereg.pipeline import estimate_pose
 
     cam = parse_camera(K, camera)
@@ -130,14 +128,9 @@ def register(
             rgb,
             f"image is {image.shape[1]}x{image.shape[0]}, depth is {depth_mm.shape[1]}x{depth_mm.shape[0]}",
         )
-    meth = make_method(
-        method,
-        checkpoint=checkpoint,
-        icp=icp_mode if icp else None,
-        device=device,
-        seed=seed,
-        hypotheses=hypotheses,
-    )
+    meth = mo.MethodOptions(
+        method, checkpoint, icp, icp_mode, hypotheses, device, precision, threads, seed
+    ).build()
     where = f"{mask}"
     res = estimate_pose(
         depth_mm,

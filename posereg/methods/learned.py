@@ -11,9 +11,11 @@ the one with the highest *fitness* — the fraction of target points with a tran
 ties broken by the network's confidence. ``init`` (a 4×4 pose), when given, replaces the hypotheses by its
 rotation.
 
-CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default 1): every op of
-a pair is small (a 3 MB score map), so on cores shared with other work each OpenMP barrier waits for a
-descheduled thread; on this 2-core VM under load, 2 threads made the paper-size network ~6× slower than 1.
+CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default: torch's, one
+per core). Every op of a pair is small (a 3 MB score map), so on cores shared with other work each OpenMP
+barrier waits for a descheduled thread (on this 2-core VM under heavy load, 2 threads made the paper-size
+network ~6× slower than 1): pass ``threads=1`` when the cores are busy. ``precision`` 'auto' runs DCP's
+transformer in bfloat16 on CPUs with native bfloat16 units (:mod:`posereg.models.precision`).
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, source_cloud
 from posereg.geometry.transforms import cube_group
 from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.training.checkpoint import load_checkpoint
 from posereg.training.trainer import resolve_device
 from posereg.units import M_PER_MM, MM_PER_M
@@ -77,14 +80,19 @@ class LearnedMethod(RegistrationMethod):
         hypotheses: int = 1,
         batch_size: int = 48,
         seed: int = 0,
-        threads: int | None = 1,
+        threads: int | None = None,
+        precision: str = "auto",
     ):
         self.device = resolve_device(device)
         self.model, self.config, info = load_checkpoint(checkpoint, self.device)
         self.name = self.config.model
+        self.precision = resolve_precision(precision, self.device)
+        set_inference_precision(self.model, self.precision)
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
         self.batch_size = max(1, int(batch_size))
         self.seed = int(seed)
+        if threads is not None and threads < 1:
+            raise PoseregError(f"threads must be ≥ 1, got {threads}")
         self.threads = threads if self.device.type == "cpu" else None  # intra-op threads of CPU forwards
         self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", 1.0 / 15.0))
         self._sources: dict[int, np.ndarray] = {}
@@ -160,8 +168,10 @@ class LearnedMethod(RegistrationMethod):
         for p, r in enumerate(results):
             (fit_p, conf_p), R, t, matches = r
             matches = (
-                np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches
-            ).astype(np.int64).reshape(-1, 2)  # (K, 2) [source index, index into the caller's target]
+                (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
+                .astype(np.int64)
+                .reshape(-1, 2)
+            )  # (K, 2) [source index, index into the caller's target]
             source = self.source_for(models[p])
             target = np.asarray(targets[p], dtype=np.float64)
             points = np.stack([source[matches[:, 0]], target[matches[:, 1]]], axis=1)  # (K, 2, 3) mm

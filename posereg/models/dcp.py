@@ -72,7 +72,9 @@ class DCPNet(nn.Module):
     def scores(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """source (B, M, 3), target (B, N, 3) → S_ij = ⟨f_x^i, f_y^j⟩ / √d: (B, M, N)."""
         fx, fy = self.extractor(source, target)  # (B, d, M), (B, d, N)
-        fx, fy = self.transformer(fx, fy)  # (B, d, M), (B, d, N)
+        dtype = self.transformer.final_norm.weight.dtype  # bfloat16 on capable CPUs: precision.py
+        fx, fy = self.transformer(fx.to(dtype), fy.to(dtype))  # (B, d, M), (B, d, N)
+        fx, fy = fx.to(source.dtype), fy.to(source.dtype)
         return fx.transpose(1, 2) @ fy / math.sqrt(fx.shape[1])  # (B, M, N)
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:

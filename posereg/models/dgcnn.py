@@ -96,16 +96,19 @@ def centred_edge_extremes(
     """
     B, _, N = f.shape
     k = idx.shape[-1]
-    A = conv.nbr(f).transpose(1, 2)  # (B, N, w) neighbour term
-    C = conv.ctr(f).transpose(1, 2)  # (B, N, w) centre term
+    pts = f.transpose(1, 2)  # (B, N, C)
+    A = pts @ conv.nbr.weight[..., 0].T  # (B, N, w) neighbour term, row-major: rows are gathered below
+    C = pts @ conv.ctr.weight[..., 0].T  # (B, N, w) centre term
     w = A.shape[2]
-    flat = (idx + N * torch.arange(B, device=idx.device)[:, None, None]).reshape(B * N * k)  # (B·N·k,)
+    # (k·B·N,) neighbour-major flat row indices: the gathered slab for one neighbour rank is contiguous
+    flat = (idx + N * torch.arange(B, device=idx.device)[:, None, None]).permute(2, 0, 1).reshape(k * B * N)
     count = torch.bincount(flat, minlength=B * N).view(B, N, 1).to(A.dtype)  # (B, N, 1) uses as a neighbour
     a = A - (count * A).sum(1, keepdim=True) / (N * k)  # (B, N, w) neighbour term, centred over the edges
     c = C - C.mean(1, keepdim=True)  # (B, N, w) centre term, centred
-    g = a.reshape(B * N, w)[flat].view(B, N, k, w)  # (B, N, k, w) centred neighbour term of every edge
-    hi, lo = g.amax(dim=2), g.amin(dim=2)  # (B, N, w) (aminmax is slower here)
-    var = ((count * a * a).sum(1) + 2 * (c * g.sum(2)).sum(1) + k * (c * c).sum(1)) / (N * k)  # (B, w)
+    # (k, B, N, w) centred neighbour term of every edge (index_select: ~2× faster than fancy indexing)
+    g = torch.index_select(a.reshape(B * N, w), 0, flat).view(k, B, N, w)
+    hi, lo = g.amax(dim=0), g.amin(dim=0)  # (B, N, w) (aminmax is slower here)
+    var = ((count * a * a).sum(1) + 2 * (c * g.sum(0)).sum(1) + k * (c * c).sum(1)) / (N * k)  # (B, w)
     return var, hi + c, lo + c
 
 
@@ -168,13 +171,16 @@ class DGCNN(nn.Module):
         return F.relu(norm(fx)), F.relu(norm(fy))
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        fused = self.use_mn and not self.training and not torch.is_grad_enabled()
+        if fused and len(source) > 1:  # per pair: its edge tensors (~20 MB) stay in cache, ~30 % faster
+            pairs = [self(source[b : b + 1], target[b : b + 1]) for b in range(len(source))]
+            return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
         x = source.transpose(1, 2)  # (B, 3, M)
         y = target.transpose(1, 2)  # (B, 3, N)
         idx_x, idx_y = knn(x, self.k), knn(y, self.k)  # (B, M, k), (B, N, k): neighbourhoods of the input
         if self.use_mn:
             x, y = match_norm(x, y)
         outs_x, outs_y = [], []
-        fused = self.use_mn and not self.training and not torch.is_grad_enabled()
         for conv, norm in zip(self.convs, self.norms, strict=True):
             if fused:
                 x, y = fused_edge_layer(conv, norm, x, y, idx_x, idx_y)  # (B, w, M), (B, w, N)
@@ -187,6 +193,7 @@ class DGCNN(nn.Module):
             x, y = ex.amax(dim=-1), ey.amax(dim=-1)  # (B, w, M), (B, w, N)
             outs_x.append(x)
             outs_y.append(y)
-        fx = self.proj(torch.cat(outs_x, dim=1))  # (B, d, M)
-        fy = self.proj(torch.cat(outs_y, dim=1))  # (B, d, N)
+        dtype = self.proj.weight.dtype  # bfloat16 at inference on capable CPUs (posereg.models.precision)
+        fx = self.proj(torch.cat(outs_x, dim=1).to(dtype)).to(source.dtype)  # (B, d, M)
+        fy = self.proj(torch.cat(outs_y, dim=1).to(dtype)).to(source.dtype)  # (B, d, N)
         return self._norm_act(self.proj_norm, fx, fy)

@@ -191,9 +191,16 @@ class IDAMNet(nn.Module):
             R = dR @ R
             t = (dR @ t[..., None]).squeeze(-1) + dt
         return IDAMOutput(
-            src_idx=src_idx, tgt_idx=tgt_idx, sig_src=torch.gather(sig_x, 1, src_idx),
-            sig_tgt=torch.gather(sig_y, 1, tgt_idx), scores=scores, weight_logits=logits, weights=weights,
-            corr=corr, R=R, t=t,
+            src_idx=src_idx,
+            tgt_idx=tgt_idx,
+            sig_src=torch.gather(sig_x, 1, src_idx),
+            sig_tgt=torch.gather(sig_y, 1, tgt_idx),
+            scores=scores,
+            weight_logits=logits,
+            weights=weights,
+            corr=corr,
+            R=R,
+            t=t,
         )
 
     @torch.no_grad()

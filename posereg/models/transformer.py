@@ -8,9 +8,39 @@ to the encoded b, feed-forward); pre-LayerNorm residual blocks, as DCP.
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from posereg.models.config import ModelConfig
+
+
+class Attention(nn.Module):
+    """Multi-head attention, parameter-compatible with ``nn.MultiheadAttention`` (same names and init).
+
+    Written on ``F.scaled_dot_product_attention`` because PyTorch's module takes a slow copy-heavy path for
+    cross-attention in bfloat16 on CPU (~2 s at paper size, against ~6 ms here), which the inference fast path
+    (:mod:`posereg.models.precision`) needs.
+    """
+
+    def __init__(self, d: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.in_proj_weight = nn.Parameter(torch.empty(3 * d, d))  # rows: W_q, W_k, W_v
+        self.in_proj_bias = nn.Parameter(torch.zeros(3 * d))
+        self.out_proj = nn.Linear(d, d)
+        nn.init.xavier_uniform_(self.in_proj_weight)
+        nn.init.zeros_(self.out_proj.bias)
+
+    def forward(self, q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
+        """q: (B, L, d) queries, kv: (B, S, d) keys and values → (B, L, d)."""
+        B, L, d = q.shape
+        S, h = kv.shape[1], self.heads
+        w_q, w_kv = self.in_proj_weight.split([d, 2 * d])
+        b_q, b_kv = self.in_proj_bias.split([d, 2 * d])
+        Q = F.linear(q, w_q, b_q).view(B, L, h, d // h).transpose(1, 2)  # (B, h, L, d/h)
+        K, V = F.linear(kv, w_kv, b_kv).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 × (B, h, S, d/h)
+        out = F.scaled_dot_product_attention(Q, K, V)  # (B, h, L, d/h)
+        return self.out_proj(out.transpose(1, 2).reshape(B, L, d))
 
 
 class _FeedForward(nn.Module):
@@ -26,13 +56,13 @@ class EncoderLayer(nn.Module):
     def __init__(self, d: int, heads: int, ff: int):
         super().__init__()
         self.norm1, self.norm2 = nn.LayerNorm(d), nn.LayerNorm(d)
-        self.attn = nn.MultiheadAttention(d, heads, batch_first=True)
+        self.attn = Attention(d, heads)
         self.ff = _FeedForward(d, ff)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, L, d) → (B, L, d)."""
         h = self.norm1(x)
-        x = x + self.attn(h, h, h, need_weights=False)[0]
+        x = x + self.attn(h, h)
         return x + self.ff(self.norm2(x))
 
 
@@ -40,16 +70,16 @@ class DecoderLayer(nn.Module):
     def __init__(self, d: int, heads: int, ff: int):
         super().__init__()
         self.norm1, self.norm2, self.norm3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
-        self.self_attn = nn.MultiheadAttention(d, heads, batch_first=True)
-        self.cross_attn = nn.MultiheadAttention(d, heads, batch_first=True)
+        self.self_attn = Attention(d, heads)
+        self.cross_attn = Attention(d, heads)
         self.ff = _FeedForward(d, ff)
 
     def forward(self, q: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """q: (B, L, d) queries, memory: (B, L', d) encoded other cloud → (B, L, d)."""
         h = self.norm1(q)
-        q = q + self.self_attn(h, h, h, need_weights=False)[0]
+        q = q + self.self_attn(h, h)
         h = self.norm2(q)
-        q = q + self.cross_attn(h, memory, memory, need_weights=False)[0]
+        q = q + self.cross_attn(h, memory)
         return q + self.ff(self.norm3(q))
 
 

@@ -54,6 +54,7 @@ class TrainConfig:
     lr: float = 1e-3
     weight_decay: float = 1e-4
     loss: str = "nll"  # "nll" on the assignment map (paper) | "svd" (DCP's, ablation)
+    nll_balance: float | None = None  # None: the paper's NLL; b: pairs weighted b, bins 1 − b (losses.py)
     assign_ratio: float = 1.0 / 15.0  # GT match threshold as a fraction of the object diameter
     rotation: RotationSchedule = RotationSchedule()
     val_every: int = 250  # steps between validations (and best-checkpoint updates)
@@ -69,6 +70,8 @@ class TrainConfig:
             raise PoseregError("iterations and batch size must be ≥ 1")
         if not self.lr > 0:
             raise PoseregError(f"learning rate must be > 0 (got {self.lr})")
+        if self.nll_balance is not None and not 0.0 < self.nll_balance < 1.0:
+            raise PoseregError(f"NLL balance must lie in (0, 1) (got {self.nll_balance})")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -149,6 +152,7 @@ def make_config(
     lr: float | None = None,
     seed: int | None = None,
     fpfh_radii: tuple[float, float] | None = None,
+    nll_balance: float | None = None,
 ) -> TrainConfig:
     """A preset with the command-line overrides applied (None keeps the preset's value).
 
@@ -175,5 +179,12 @@ def make_config(
         matcher=matcher if matcher is not None else base.model.matcher,
         **radii,
     )
-    over = {"iterations": iterations, "batch_size": batch_size, "lr": lr, "seed": seed, "loss": loss}
+    over = {
+        "iterations": iterations,
+        "batch_size": batch_size,
+        "lr": lr,
+        "seed": seed,
+        "loss": loss,
+        "nll_balance": nll_balance,
+    }
     return replace(base, model=m, **{k: v for k, v in over.items() if v is not None})

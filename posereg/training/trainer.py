@@ -101,24 +101,24 @@ def split_rows(n: int, val_size: int, seed: int) -> tuple[np.ndarray, np.ndarray
     return perm[n_val:], perm[:n_val]
 
 
-def compute_loss(model: nn.Module, batch: dict, loss_kind: str) -> tuple[torch.Tensor, torch.Tensor]:
+def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
     """→ (scalar loss, log assignment (B, M+1, N+1)); IDAM: (loss, its IDAMOutput)."""
     if idam_training.is_idam(model):
         loss, out, _ = idam_training.compute_loss(model, batch)
         return loss, out
     log_p = model(batch["source"], batch["target"])  # (B, M+1, N+1)
-    if loss_kind == "nll":
-        return nll_loss(log_p, batch["src_to_tgt"], batch["tgt_to_src"]), log_p
+    if config.loss == "nll":
+        return nll_loss(log_p, batch["src_to_tgt"], batch["tgt_to_src"], config.nll_balance), log_p
     return svd_loss(log_p, batch["source"], batch["target"], batch["R"], batch["t"]), log_p
 
 
 def train_step(
-    model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, loss_kind: str
+    model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, config: TrainConfig
 ) -> float | None:
     """One Adam step; returns the loss, or None when the loss or a gradient was non-finite (step skipped)."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
-    loss, _ = compute_loss(model, batch, loss_kind)
+    loss, _ = compute_loss(model, batch, config)
     if not torch.isfinite(loss):
         return None
     loss.backward()
@@ -131,7 +131,7 @@ def train_step(
 
 
 @torch.no_grad()
-def evaluate_batches(model: nn.Module, loader, loss_kind: str, device: torch.device) -> dict:
+def evaluate_batches(model: nn.Module, loader, config: TrainConfig, device: torch.device) -> dict:
     """Held-out metrics: loss, matches, true matches, inlier recall, rotation errors (see module doc)."""
     if idam_training.is_idam(model):
         return idam_training.evaluate_batches(model, loader, device)
@@ -140,7 +140,7 @@ def evaluate_batches(model: nn.Module, loader, loss_kind: str, device: torch.dev
     losses, n_pred, n_true, n_gt, rot = [], 0, 0, 0, []
     for batch in loader:
         batch = {k: v.to(device) for k, v in batch.items()}
-        loss, log_p = compute_loss(model, batch, loss_kind)
+        loss, log_p = compute_loss(model, batch, config)
         losses.append(float(loss))
         src_idx, _, keep = matches_from_log_assignment(log_p, threshold)  # (B, N) ×3
         R, _ = pose_from_matches(batch["source"], batch["target"], src_idx, keep)
@@ -241,7 +241,8 @@ def train(
     if resume and last_path.exists():
         ckpt = read_checkpoint(last_path)
         saved = TrainConfig.from_dict(ckpt["train_config"])
-        if saved.model != config.model or saved.loss != config.loss:
+        same_loss = (saved.loss, saved.nll_balance) == (config.loss, config.nll_balance)
+        if saved.model != config.model or not same_loss:
             raise input_error(last_path, "checkpoint was trained with another model/loss configuration")
         config = TrainConfig.from_dict({**saved.to_dict(), "iterations": config.iterations})
     elif not resume and last_path.exists():
@@ -317,7 +318,7 @@ def train(
 
     def validate(step: int) -> dict:
         nonlocal best, best_metrics
-        m = evaluate_batches(model, val_loader, config.loss, dev)
+        m = evaluate_batches(model, val_loader, config, dev)
         m = {"step": step, **m}
         log.add(m)
         if best is None or _score(m) > best:
@@ -331,7 +332,7 @@ def train(
     ts = time.perf_counter()  # throughput counts data loading + the step, not validation or checkpoints
     for batch in loader:
         batch = {k: v.to(dev) for k, v in batch.items()}
-        loss = train_step(train_model, optimizer, batch, config.loss)
+        loss = train_step(train_model, optimizer, batch, config)
         train_time += time.perf_counter() - ts
         step += 1
         done += 1

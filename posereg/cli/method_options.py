@@ -1,0 +1,63 @@
+"""The method options shared by ``register`` and ``bop-export``: one definition, one help text each.
+
+``MethodOptions`` collects them so both commands build their method with one call.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from posereg.methods.base import RegistrationMethod
+
+Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
+Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
+UseICP = Annotated[bool, typer.Option("--icp", help="Refine with Open3D ICP (20 mm).")]
+ICPMode = Annotated[str, typer.Option("--icp-mode", help="ICP objective: point | plane.")]
+Hypotheses = Annotated[
+    int | None, typer.Option("--hypotheses", help="Learned methods: 1 or 24 rotation hypotheses.")
+]
+Device = Annotated[str, typer.Option("--device", help="Learned methods: auto | cpu | cuda.")]
+Precision = Annotated[
+    str,
+    typer.Option(
+        "--precision", help="Learned methods: auto (bf16 transformer on CPUs with bf16 units) | fp32 | bf16."
+    ),
+]
+Threads = Annotated[
+    int | None, typer.Option("--threads", help="Learned methods on CPU: torch threads (default: 1 per core).")
+]
+Seed = Annotated[int, typer.Option("--seed", help="Seed of the cloud sampling and RANSAC.")]
+
+
+@dataclass(frozen=True)
+class MethodOptions:
+    """What the shared options say; :meth:`build` turns them into a method."""
+
+    method: str
+    checkpoint: Path | None
+    icp: bool
+    icp_mode: str
+    hypotheses: int | None
+    device: str
+    precision: str
+    threads: int | None
+    seed: int
+
+    def build(self) -> RegistrationMethod:
+        from posereg.methods.registry import make_method
+
+        learned = {"hypotheses": self.hypotheses, "threads": self.threads}
+        if self.precision != "auto":  # only learned methods take it; 'auto' is their default
+            learned["precision"] = self.precision
+        return make_method(
+            self.method,
+            checkpoint=self.checkpoint,
+            icp=self.icp_mode if self.icp else None,
+            device=self.device,
+            seed=self.seed,
+            **learned,
+        )
