@@ -62,9 +62,8 @@ class Mode:
 MODES = {
     "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, preset="tiny"),  # checks the runner itself, in ~2 min
     "quick": Mode("quick", 4, 20, 8, 200, 8, 1),
-    # 700 steps of the cpu preset per network (the preset's own 1500 for one network take ~30 min here):
-    # five networks in parallel fit the benchmark's hour on 2 cores.
-    "full": Mode("full", 8, 40, 16, 700, None, 3),
+    # the cpu preset's own 1500 steps per network: ~8 min each on one core, two at a time
+    "full": Mode("full", 8, 40, 16, None, None, 3),
 }
 
 
@@ -165,6 +164,20 @@ def _train_args(net: Network, cache: Path, run: Path, mode: Mode, seed: int) -> 
     return args
 
 
+def _same_config(run: Path, net: Network, mode: Mode, seed: int) -> bool:
+    """Whether the finished run in ``run`` was trained with the configuration this benchmark asks for."""
+    from posereg.training import make_config
+
+    want = make_config(
+        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=mode.iterations
+    )
+    try:
+        have = json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return have == json.loads(json.dumps(want.to_dict()))
+
+
 def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, seed: int, parallel: int):
     """Train (or reuse) ``nets``, ``parallel`` at a time (one thread each); → {name: (best.pt, summary)}."""
     out: dict[str, tuple[Path, dict]] = {}
@@ -186,8 +199,13 @@ def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, see
             net = todo.pop(0)
             run = work / "runs" / net.name
             if (run / "best.pt").is_file() and (run / "summary.json").is_file():
-                out[net.name] = (run / "best.pt", json.loads((run / "summary.json").read_text()))
-                continue
+                if _same_config(run, net, mode, seed):
+                    out[net.name] = (run / "best.pt", json.loads((run / "summary.json").read_text()))
+                    continue
+                stale = run.with_name(f"{run.name}.stale")
+                shutil.rmtree(stale, ignore_errors=True)
+                run.rename(stale)  # trained with another recipe: kept aside, trained again
+                log(f"  {net.name}: the finished run used another configuration; moved to {stale}")
             run.mkdir(parents=True, exist_ok=True)
             args = _train_args(net, cache, run, mode, seed)
             log(f"training {net.name}: posereg {' '.join(args)}")

@@ -4,28 +4,27 @@
 preset      points M/N  k      widths          d    ff    sink  iters  batch   lr      rotation range
 ==========  =========  ======  ==============  ===  ====  ====  =====  ======  ======  ===============
 paper       1024/768   20      64,64,128,256   512  1024  50    30000  32      1e-3    full (DESIGN §2)
-cpu         192/144    10      32,32,64,64     96   192   20    1500   8       1e-3    30°→70° curriculum
+cpu         192/144    10      32,32,64,64     96   192   20    1500   8       1e-3    30°→70°, balanced NLL
 tiny        64/48      8       16,16,32,32     32   64    20    40     4       3e-3    30°
 ==========  =========  ======  ==============  ===  ====  ====  =====  ======  ======  ===============
 
 ``paper`` is the paper's setting (Adam, weight decay 1e-4, batch 32, 30 000 iterations, full-range
-augmentation); it needs a GPU. ``cpu`` fits a 2-core CPU in ≤ 30 minutes: a fifth of the points and of the
-feature width, 20 instead of 50 Sinkhorn iterations, and a relative-rotation curriculum from 30° to 70° over
-the first 60 % of the steps instead of the full range (full range does not learn in that budget: DESIGN.md
-§5). 70° exceeds the 62.8° covering radius of the 24-element cube group, so inference over the cube-group
-hypotheses (``posereg.methods.learned``) reaches every rotation. ``tiny`` exists for the tests. All presets
-label GT matches within diameter/15 (DESIGN.md §3; ≈ 40 % of the target points are labelled, the
-mutual-NN check being the binding limit).
+augmentation, the plain NLL); it needs a GPU. ``cpu`` fits a 2-core CPU in ≤ 30 minutes: a fifth of the
+points and of the feature width, 20 instead of 50 Sinkhorn iterations, a relative-rotation curriculum from 30°
+to 70° over the first 60 % of the steps instead of the full range (full range does not learn in that budget:
+DESIGN.md §5), and the balanced NLL (matched pairs and bins weighted ½ each, ``nll_balance``; the plain mean
+is ~75 % bin terms and taught the network to send everything to the bins). 70° exceeds the 62.8° covering
+radius of the 24-element cube group, so inference over the cube-group hypotheses (``posereg.methods.learned``)
+reaches every rotation. ``tiny`` exists for the tests. All presets label GT matches within diameter/15
+(DESIGN.md §3; ≈ 40 % of the target points are labelled, the mutual-NN check being the binding limit).
 
-Throughput measured on this machine (2 shared cores, torch 1 thread, forward + backward + Adam, random
-clouds): tiny ≈ 166 samples per CPU-second; cpu ≈ 24 (MN) / 32 (``--norm batch``); paper ≈ 0.5 (batch 2),
-i.e. ≈ 540 CPU-hours for its 30 000 × 32 samples. A full ``cpu`` run on the synthetic bench data (1500
-steps = 12 000 samples, data loading and validation included) took 689 CPU-s with MN and 459 CPU-s with
-plain BatchNorm. That budget does not teach the network to match: held-out predicted matches fell from
-≈ 45 to ≈ 13 per pair with ≈ 1 true, most columns going to the bin (bench/train_synth.py, eval_synth.py).
-On 100 held-out full-rotation instances the pose was then right (< 10°) only through ICP: 88 % with
-coarse-to-fine ICP from the 24 cube-hypothesis network poses, against 83 % for the same ICP from the bare
-cube rotations and 90 % for the ``--norm batch`` ablation (which predicts no matches at all).
+Throughput measured on this machine (2 cores, torch 1 thread, forward + backward + Adam): tiny ≈ 166 samples
+per CPU-second; cpu ≈ 26 (MN) / 31 (``--norm batch``) with data loading and validation, i.e. ≈ 8 min for
+its 1500 steps; paper ≈ 0.5 (batch 2), i.e. ≈ 540 CPU-hours for its 30 000 × 32 samples. What the ``cpu``
+budget buys on 100 held-out full-rotation synthetic instances (bench/train_synth.py, eval_synth.py;
+docs/EXPERIMENTS.md): with the balanced NLL, 35 % < 10° after the 24 hypotheses + ICP (23 % with
+``--norm batch``; 21 % with the plain NLL), 9.4 predicted / 2.7 true matches per pair (batch norm 5.7 / 0.8).
+The network alone is still rarely within 10°: most of the accuracy comes from the hypotheses and ICP.
 """
 
 from __future__ import annotations
@@ -112,6 +111,7 @@ PRESETS: dict[str, TrainConfig] = {
         ),
         iterations=1500,
         batch_size=8,
+        nll_balance=0.5,
         rotation=RotationSchedule(30.0, 70.0, 900),
         val_every=250,
         val_size=64,
