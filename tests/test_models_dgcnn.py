@@ -18,6 +18,15 @@ def test_knn_matches_brute_force():
     assert (idx[..., 0] == torch.arange(25)).all()  # the point itself is its nearest neighbour
 
 
+def test_knn_feature_space_path_matches_brute_force():
+    """Non-3-D inputs (and CUDA tensors) take the topk path: same neighbour sets."""
+    torch.manual_seed(0)
+    x = torch.randn(2, 5, 25)
+    d = torch.cdist(x.transpose(1, 2), x.transpose(1, 2))
+    ref = d.topk(4, dim=-1, largest=False).indices
+    assert torch.equal(knn(x, 4).sort(-1).values, ref.sort(-1).values)
+
+
 def test_graph_feature_values():
     torch.manual_seed(0)
     x = torch.randn(1, 3, 10)

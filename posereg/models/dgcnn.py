@@ -17,11 +17,33 @@ from posereg.models.matchnorm import EPS, match_norm
 
 
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
-    """x: (B, C, N) → indices of the k nearest points of every point, itself included: (B, N, k)."""
+    """x: (B, C, N) → indices of the k nearest points of every point, itself included: (B, N, k).
+
+    3-D points on the CPU go through Open3D's exact kNN search (a spatial index: ~5× faster than ``topk`` on
+    the (N, N) distances at 1024 points, and exact distances instead of the expanded inner products);
+    anything else (feature space, CUDA) through ``topk``. Neighbour order is irrelevant to the callers.
+    """
+    if x.device.type == "cpu" and x.shape[1] == 3:
+        return _knn_open3d(x, k)
     inner = x.transpose(1, 2) @ x  # (B, N, N)
     sq = (x * x).sum(1)  # (B, N)
     neg_d2 = 2 * inner - sq[:, :, None] - sq[:, None, :]  # (B, N, N), −‖x_i − x_j‖²
     return neg_d2.topk(k, dim=-1).indices  # (B, N, k)
+
+
+def _knn_open3d(x: torch.Tensor, k: int) -> torch.Tensor:
+    """:func:`knn` for CPU point clouds x: (B, 3, N) → (B, N, k) long."""
+    from posereg._open3d import o3d
+
+    pts = x.detach().transpose(1, 2).contiguous().float().numpy()  # (B, N, 3)
+    out = []
+    for cloud in pts:
+        t = o3d.core.Tensor.from_numpy(cloud)
+        search = o3d.core.nns.NearestNeighborSearch(t)
+        search.knn_index()
+        idx, _ = search.knn_search(t, k)  # (N, k) int32, nearest first
+        out.append(torch.from_numpy(idx.numpy()).long())
+    return torch.stack(out)
 
 
 def gather_neighbours(f: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
@@ -84,7 +106,7 @@ class SampleBatchNorm(nn.Module):
 
 
 def centred_edge_extremes(
-    conv: EdgeConv, f: torch.Tensor, idx: torch.Tensor
+    conv: EdgeConv, f: torch.Tensor, idx: torch.Tensor, workspace: torch.Tensor | None = None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """What MN + per-sample BatchNorm + ReLU + max over k need of e = ``conv(f, idx)``, without building it.
 
@@ -92,7 +114,9 @@ def centred_edge_extremes(
     point's k edges (B, N, w). e = A[idx] + C (neighbour and centre terms, :class:`EdgeConv`); both are
     centred first (the neighbour term by its mean over the edges, from neighbour counts), so e − E[e] is
     their sum, the variance is a sum of per-point terms with no cancellation, and max/min over the edges
-    need only the gathered neighbour term (adding the centre term commutes with them).
+    need only the gathered neighbour term (adding the centre term commutes with them). ``workspace``: a
+    float buffer of ≥ k·B·N·w elements for the gathered terms; reusing one across layers and pairs is ~3×
+    faster than a fresh 20 MB tensor per call, whose pages are new to the cache (or faulted in from the OS).
     """
     B, _, N = f.shape
     k = idx.shape[-1]
@@ -106,7 +130,8 @@ def centred_edge_extremes(
     a = A - (count * A).sum(1, keepdim=True) / (N * k)  # (B, N, w) neighbour term, centred over the edges
     c = C - C.mean(1, keepdim=True)  # (B, N, w) centre term, centred
     # (k, B, N, w) centred neighbour term of every edge (index_select: ~2× faster than fancy indexing)
-    g = torch.index_select(a.reshape(B * N, w), 0, flat).view(k, B, N, w)
+    out = None if workspace is None else workspace[: k * B * N * w].view(k * B * N, w)
+    g = torch.index_select(a.reshape(B * N, w), 0, flat, out=out).view(k, B, N, w)
     hi, lo = g.amax(dim=0), g.amin(dim=0)  # (B, N, w) (aminmax is slower here)
     var = ((count * a * a).sum(1) + 2 * (c * g.sum(0)).sum(1) + k * (c * c).sum(1)) / (N * k)  # (B, w)
     return var, hi + c, lo + c
@@ -119,6 +144,7 @@ def fused_edge_layer(
     y: torch.Tensor,
     idx_x: torch.Tensor,
     idx_y: torch.Tensor,
+    workspace: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Inference form of one DGCNN layer: EdgeConv → MN → per-sample BatchNorm → ReLU → max over k.
 
@@ -128,8 +154,8 @@ def fused_edge_layer(
     (≈ 20 MB per cloud at paper size, ~10 passes over them) are never built. Equal to the training form
     within float tolerance (tested).
     """
-    var_x, hi_x, lo_x = centred_edge_extremes(conv, x, idx_x)
-    var_y, hi_y, lo_y = centred_edge_extremes(conv, y, idx_y)
+    var_x, hi_x, lo_x = centred_edge_extremes(conv, x, idx_x, workspace)
+    var_y, hi_y, lo_y = centred_edge_extremes(conv, y, idx_y, workspace)
     spread = torch.maximum(hi_x.amax(1), -lo_x.amin(1))  # (B, w) max |e − μ| of the source
     inv = 1.0 / spread.amax(dim=1, keepdim=True).clamp_min(EPS)  # (B, 1) = 1/β, shared by the target
 
@@ -171,10 +197,21 @@ class DGCNN(nn.Module):
         return F.relu(norm(fx)), F.relu(norm(fy))
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        fused = self.use_mn and not self.training and not torch.is_grad_enabled()
-        if fused and len(source) > 1:  # per pair: its edge tensors (~20 MB) stay in cache, ~30 % faster
-            pairs = [self(source[b : b + 1], target[b : b + 1]) for b in range(len(source))]
+        if self.use_mn and not self.training and not torch.is_grad_enabled():
+            # inference, per pair: its edge terms (~20 MB at paper size) stay in cache (~30 % faster); one
+            # gather buffer serves every layer, cloud and pair
+            widest = max(conv.nbr.out_channels for conv in self.convs)
+            workspace = source.new_empty(self.k * max(source.shape[1], target.shape[1]) * widest)
+            pairs = [
+                self._layers(source[b : b + 1], target[b : b + 1], workspace) for b in range(len(source))
+            ]
             return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
+        return self._layers(source, target)
+
+    def _layers(
+        self, source: torch.Tensor, target: torch.Tensor, workspace: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """(B, M, 3), (B, N, 3) → (B, d, M), (B, d, N); with a ``workspace``, the fused inference layers."""
         x = source.transpose(1, 2)  # (B, 3, M)
         y = target.transpose(1, 2)  # (B, 3, N)
         idx_x, idx_y = knn(x, self.k), knn(y, self.k)  # (B, M, k), (B, N, k): neighbourhoods of the input
@@ -182,15 +219,13 @@ class DGCNN(nn.Module):
             x, y = match_norm(x, y)
         outs_x, outs_y = [], []
         for conv, norm in zip(self.convs, self.norms, strict=True):
-            if fused:
-                x, y = fused_edge_layer(conv, norm, x, y, idx_x, idx_y)  # (B, w, M), (B, w, N)
-                outs_x.append(x)
-                outs_y.append(y)
-                continue
-            ex = conv(x, idx_x)  # (B, w, M, k)
-            ey = conv(y, idx_y)  # (B, w, N, k)
-            ex, ey = self._norm_act(norm, ex, ey)
-            x, y = ex.amax(dim=-1), ey.amax(dim=-1)  # (B, w, M), (B, w, N)
+            if workspace is not None:
+                x, y = fused_edge_layer(conv, norm, x, y, idx_x, idx_y, workspace)  # (B, w, M), (B, w, N)
+            else:
+                ex = conv(x, idx_x)  # (B, w, M, k)
+                ey = conv(y, idx_y)  # (B, w, N, k)
+                ex, ey = self._norm_act(norm, ex, ey)
+                x, y = ex.amax(dim=-1), ey.amax(dim=-1)  # (B, w, M), (B, w, N)
             outs_x.append(x)
             outs_y.append(y)
         dtype = self.proj.weight.dtype  # bfloat16 at inference on capable CPUs (posereg.models.precision)

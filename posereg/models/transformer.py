@@ -62,8 +62,8 @@ class EncoderLayer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """x: (B, L, d) → (B, L, d)."""
         h = self.norm1(x)
-        x = x + self.attn(h, h)
-        return x + self.ff(self.norm2(x))
+        x = self.attn(h, h).add_(x)  # in place on fresh outputs: residual adds without a new tensor
+        return self.ff(self.norm2(x)).add_(x)
 
 
 class DecoderLayer(nn.Module):
@@ -77,10 +77,10 @@ class DecoderLayer(nn.Module):
     def forward(self, q: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         """q: (B, L, d) queries, memory: (B, L', d) encoded other cloud → (B, L, d)."""
         h = self.norm1(q)
-        q = q + self.self_attn(h, h)
+        q = self.self_attn(h, h).add_(q)
         h = self.norm2(q)
-        q = q + self.cross_attn(h, memory)
-        return q + self.ff(self.norm3(q))
+        q = self.cross_attn(h, memory).add_(q)
+        return self.ff(self.norm3(q)).add_(q)
 
 
 class Transformer(nn.Module):
@@ -99,6 +99,6 @@ class Transformer(nn.Module):
 
     def forward(self, fx: torch.Tensor, fy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, y = fx.transpose(1, 2), fy.transpose(1, 2)  # (B, M, d), (B, N, d)
-        x_out = x + self.phi(x, y)  # (B, M, d)
-        y_out = y + self.phi(y, x)  # (B, N, d)
+        x_out = self.phi(x, y).add_(x)  # (B, M, d)
+        y_out = self.phi(y, x).add_(y)  # (B, N, d)
         return x_out.transpose(1, 2), y_out.transpose(1, 2)
