@@ -228,7 +228,7 @@ def test_camera_file_with_several_images_needs_an_id(frame, tmp_path, capsys):
     assert "no image 7" in capsys.readouterr().err
 
 
-def test_learned_method_runs_from_a_checkpoint(frame, tmp_path):
+def test_learned_method_runs_from_a_checkpoint(frame, tmp_path, capsys):
     pytest.importorskip("posereg.methods.learned")
     import torch
 
@@ -266,3 +266,10 @@ def test_learned_method_runs_from_a_checkpoint(frame, tmp_path):
     assert "icp" in pose["timings_s"] and pose["method"] == "dcp-mn+icp"
     # the wrong network type is refused, naming the checkpoint
     assert run([*base_args(frame), "--K", KARG, "--method", "idam-mn", "--checkpoint", ckpt]) == 2
+    # precision and threads are learned-method options: bad values exit 2 with one line
+    for extra, problem in ((["--precision", "half"], "precision"), (["--threads", "0"], "threads")):
+        args = [*base_args(frame), "--K", KARG, "--method", "dcp-mn", "--checkpoint", ckpt, *extra]
+        assert run(args) == 2
+        assert problem in capsys.readouterr().err
+    assert run([*base_args(frame), "--K", KARG, "--method", "icp", "--precision", "fp32"]) == 2
+    assert "only to learned methods" in capsys.readouterr().err
