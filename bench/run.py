@@ -62,8 +62,9 @@ class Mode:
 MODES = {
     "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, preset="tiny"),  # checks the runner itself, in ~2 min
     "quick": Mode("quick", 4, 20, 8, 200, 8, 1),
-    # the cpu preset's own 1500 steps per network: ~8 min each on one core, two at a time
-    "full": Mode("full", 8, 40, 16, None, None, 3),
+    # 1500 of the cpu preset's 7000 steps per network (~8 min each on one core, two at a time): the
+    # preset's full 24 min on 2 cores for each of the five networks would take ~2 h here
+    "full": Mode("full", 8, 40, 16, 1500, None, 3),
 }
 
 
