@@ -53,18 +53,19 @@ class Mode:
     train_scenes: int
     train_images: int  # per scene
     test_images: int  # synthetic test split: 1 scene of this many images
-    iterations: int | None  # training steps (None: the preset's)
+    iterations: int | None  # training steps of the other networks (None: the preset's)
     ycbv_images: int | None  # real YCB-V frames used (None: all 60)
     ppf_images: int  # images of each real set in the PPF subset
+    main_iterations: int | None  # training steps of the main pair, DCP-MN and DCP-BN (None: the preset's)
     preset: str = "cpu"
 
 
 MODES = {
-    "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, preset="tiny"),  # checks the runner itself, in ~2 min
-    "quick": Mode("quick", 4, 20, 8, 200, 8, 1),
-    # 1500 of the cpu preset's 7000 steps per network (~8 min each on one core, two at a time): the
-    # preset's full 24 min on 2 cores for each of the five networks would take ~2 h here
-    "full": Mode("full", 8, 40, 16, 1500, None, 3),
+    "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, main_iterations=20, preset="tiny"),  # the runner, ~2 min
+    "quick": Mode("quick", 4, 20, 8, 200, 8, 1, main_iterations=200),
+    # DCP-MN and its no-MN twin train the cpu preset's whole 7000 steps (~34 min side by side, one core
+    # each); the other networks 1500 (~8 min each): all five at 7000 would take ~2 h here
+    "full": Mode("full", 8, 40, 16, 1500, None, 3, main_iterations=None),
 }
 
 
@@ -76,18 +77,40 @@ class Network:
     model: str
     norm: str = "mn"
     loss: str = "nll"
+    main: bool = False  # trains Mode.main_iterations steps, else Mode.iterations
 
 
-NETWORKS = (
-    Network("dcp-mn", "dcp-mn"),
-    Network("dcp-bn", "dcp-mn", norm="batch"),
+NETWORKS = (  # the long runs first, so they start first
+    Network("dcp-mn", "dcp-mn", main=True),
+    Network("dcp-bn", "dcp-mn", norm="batch", main=True),
+    Network("dcp-mn-short", "dcp-mn"),  # DCP-MN at the SVD ablation's budget (when it differs)
     Network("dcp-mn-svd", "dcp-mn", loss="svd"),
     Network("idam-mn", "idam-mn"),
     Network("idam-fpfh", "idam-fpfh"),
 )
 CLASSICAL_ROWS = ("icp", "fgr+icp", "ransac+icp", "ppf+icp")
 LEARNED_ROWS = ("dcp-mn", "dcp-mn+icp", "idam-mn", "idam-mn+icp", "idam-fpfh", "idam-fpfh+icp")
-ABLATION_ROWS = ("dcp-mn", "dcp-bn", "dcp-mn+icp", "dcp-bn+icp", "dcp-mn-svd", "dcp-mn-svd+icp")
+# Table 5 (Match Normalization) at the main budget; Table 4 (NLL vs SVD loss) at the other networks' budget
+ABLATION_ROWS = (
+    "dcp-mn",
+    "dcp-bn",
+    "dcp-mn+icp",
+    "dcp-bn+icp",
+    "dcp-mn-short",
+    "dcp-mn-svd",
+    "dcp-mn-short+icp",
+    "dcp-mn-svd+icp",
+)
+
+
+def steps(net: Network, mode: Mode) -> int | None:
+    """Training steps of ``net`` in ``mode`` (None: the preset's)."""
+    return mode.main_iterations if net.main else mode.iterations
+
+
+def networks(mode: Mode) -> list[Network]:
+    """The networks ``mode`` trains: the short DCP-MN twin only when its budget differs from the main one."""
+    return [n for n in NETWORKS if n.name != "dcp-mn-short" or mode.iterations != mode.main_iterations]
 
 
 def log(msg: str) -> None:
@@ -158,8 +181,8 @@ def make_cache(work: Path, synth: Path, seed: int) -> Path:
 def _train_args(net: Network, cache: Path, run: Path, mode: Mode, seed: int) -> list[str]:
     args = ["train", "--data", str(cache), "--model", net.model, "--preset", mode.preset, "--out", str(run)]
     args += ["--norm", net.norm, "--loss", net.loss, "--seed", str(seed), "--device", "auto"]
-    if mode.iterations:
-        args += ["--iterations", str(mode.iterations)]
+    if steps(net, mode):
+        args += ["--iterations", str(steps(net, mode))]
     if (run / "last.pt").is_file():
         args.append("--resume")  # an interrupted benchmark continues its runs
     return args
@@ -170,7 +193,7 @@ def _same_config(run: Path, net: Network, mode: Mode, seed: int) -> bool:
     from posereg.training import make_config
 
     want = make_config(
-        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=mode.iterations
+        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=steps(net, mode)
     )
     try:
         have = json.loads((run / "config.json").read_text())
@@ -498,6 +521,12 @@ def _run_script(script: str, extra: list[str]) -> str:
     return out if out.lstrip().startswith("|") or "\n|" in out else f"```\n{out}\n```"
 
 
+def _steps_text(n: int | None, mode: Mode) -> str:
+    from posereg.training import make_config
+
+    return str(n or make_config(mode.preset).iterations)
+
+
 def write_report(
     path: Path,
     cmd: str,
@@ -555,8 +584,10 @@ def write_report(
         parts += [
             "## Ablations (paper Tables 4–5) — synthetic test split",
             "",
-            "`dcp-bn`: plain BatchNorm instead of Match Normalization; `dcp-mn-svd`: DCP's SVD loss "
-            "instead of NLL. Same data, same budget.",
+            "`dcp-bn`: plain BatchNorm instead of Match Normalization (paper Table 5), trained like `dcp-mn` "
+            f"({_steps_text(mode.main_iterations, mode)} steps); `dcp-mn-svd`: DCP's SVD loss instead of NLL "
+            f"(Table 4), trained like `dcp-mn-short` ({_steps_text(mode.iterations, mode)} steps; the same "
+            "network as `dcp-mn` at that budget, shown only when the budgets differ). Same data, same seed.",
             "",
             table(ablation),
             "",
@@ -564,8 +595,10 @@ def write_report(
     parts += [
         "## Training",
         "",
-        f"All networks: preset `{mode.preset}`, same cache, same seed; trained {mode.iterations or 'preset'} "
-        "steps, in parallel with one thread each (so wall time includes sharing the 2 cores).",
+        f"All networks: preset `{mode.preset}`, same cache, same seed; `dcp-mn` and `dcp-bn` trained "
+        f"{_steps_text(mode.main_iterations, mode)} steps, the others {_steps_text(mode.iterations, mode)}, "
+        "two at a time with one thread each (so wall time includes sharing the 2 cores). A row given with "
+        "`--checkpoint` shows its own run's summary.",
         "",
         "| Network | steps | wall (min) | CPU (min) | samples/s (wall) | "
         "best validation (step: median rot. error, < 10°) |",
@@ -624,7 +657,11 @@ def main(argv: list[str] | None = None) -> int:
     given = dict(c.split("=", 1) for c in args.checkpoint)
     ckpts: dict[str, Path] = {k: Path(v) for k, v in given.items()}
     train_info: dict[str, dict] = {}
-    nets = [n for n in NETWORKS if n.name in wanted and n.name not in ckpts]
+    for name, path in ckpts.items():  # a given checkpoint's own training summary, when it lies beside it
+        summary = path.parent / "summary.json"
+        if summary.is_file():
+            train_info[name] = json.loads(summary.read_text())
+    nets = [n for n in networks(mode) if n.name in wanted and n.name not in ckpts]
     if nets:
         cache = make_cache(work, synth, args.seed)
         for name, (best, summary) in train_networks(
@@ -669,9 +706,12 @@ def main(argv: list[str] | None = None) -> int:
             done = run_method(name, sets[-1], ckpts, work, None, args.seed)
             if done is not None:
                 ablation.append(done[0])
-    cmd = {"quick": "make bench-quick", "full": "make bench"}.get(
-        mode.name, f"python -m bench.run --mode {mode.name}"
-    )
+    argv = sys.argv[1:] if argv is None else argv
+    make = {
+        ("--out", "BENCHMARKS.md"): "make bench",
+        ("--quick", "--out", "work/BENCHMARKS.quick.md"): "make bench-quick",
+    }
+    cmd = make.get(tuple(argv)) or " ".join(["python -m bench.run", *argv])
     write_report(
         args.out, cmd, mode, tables, ablation, subset_rows, train_info, timing, time.perf_counter() - t0
     )

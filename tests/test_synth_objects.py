@@ -65,8 +65,9 @@ def test_procedural_set_is_diverse_and_deterministic():
     c = procedural_objects(5, np.random.default_rng(1))
     assert len({k for k, _ in a}) == 5  # distinct kinds
     diam = np.array([diameter_of(m.vertices) for _, m in a])
-    assert diam.min() >= 60 - 1e-6 and diam.max() <= 360 + 1e-6
-    assert diam.max() / diam.min() > 2.5  # small and large objects, as real datasets
+    assert diam.min() >= 100 - 1e-6 and diam.max() <= 300 + 1e-6  # LINEMOD's range
+    # small and large objects, as real datasets: one in the lowest fifth of log[100, 300], one in the highest
+    assert diam.max() / diam.min() > 3.0**0.6 - 1e-9
     for (ka, ma), (kb, mb) in zip(a, b, strict=True):
         assert ka == kb
         np.testing.assert_array_equal(ma.vertices, mb.vertices)

@@ -177,8 +177,13 @@ def make_object(kind: str, diameter_mm: float, rng: np.random.Generator) -> trim
     return mesh
 
 
-def object_diameters(n: int, rng: np.random.Generator, lo: float = 60.0, hi: float = 360.0) -> np.ndarray:
-    """``n`` diameters spread log-uniformly over [lo, hi] mm (strata + jitter, shuffled): (n,)."""
+def object_diameters(n: int, rng: np.random.Generator, lo: float = 100.0, hi: float = 300.0) -> np.ndarray:
+    """``n`` diameters spread log-uniformly over [lo, hi] mm (strata + jitter, shuffled): (n,).
+
+    The default range is LINEMOD's (ape 102 mm … driller 262 mm): a smaller object seen from the
+    generator's 0.45–1.2 m rarely covers the 2000 valid pixels the training rule asks for, so it would
+    be tested without ever being trained on.
+    """
     edges = np.geomspace(lo, hi, n + 1)
     d = np.exp(rng.uniform(np.log(edges[:-1]), np.log(edges[1:])))
     return rng.permutation(d)

@@ -3,7 +3,7 @@
 Every image is an independent tabletop: 3–5 of the objects (each at most once) in uniformly random
 rotations resting on a support plane (lowest point 0–5 mm above it; no physics), 1–3 distractor boxes or
 cylinders standing between some objects and the camera so that they occlude, seen from a random elevated
-viewpoint (azimuth uniform, elevation 30–80°, 0.5–1.5 m from the middle of the layout, ±15° roll). Depth
+viewpoint (azimuth uniform, elevation 30–80°, 0.45–1.2 m from the middle of the layout, ±15° roll). Depth
 is ray-cast on the CPU with :class:`~posereg.geometry.render.DepthRenderer`, then passed through the
 sensor model of :mod:`posereg.synth.noise`. ``mask/`` is the exact silhouette of each GT pose (rendered
 alone), ``mask_visib/`` the visible part with the sensor model's border misalignment; the counts in
@@ -143,7 +143,7 @@ def _sample_scene(models: Sequence[Model], rng: np.random.Generator):
     """One tabletop: (object indices, objects, distractors, plane, camera R_w2c, t_w2c)."""
     k = int(min(len(models), rng.integers(3, 6)))
     chosen = [int(i) for i in rng.choice(len(models), size=k, replace=False)]
-    dist = rng.uniform(500.0, 1500.0)  # camera to the middle of the layout
+    dist = rng.uniform(450.0, 1200.0)  # camera to the middle of the layout (LM's test range is 0.6–1.1 m)
     radius = 0.25 * dist  # layout radius: the objects stay in a 640×480 view at that distance
 
     rots, lifts, radii = [], [], []
