@@ -159,6 +159,30 @@ def test_refine_improves_a_perturbed_pose(drill, mode):
     assert np.median(np.linalg.norm(back - gt_back, axis=1)) < 3.0
 
 
+def test_refine_verifies_ranked_candidates(drill):
+    """A method whose best-ranked pose is a flip but whose 2nd candidate is near the truth: ICP from one
+    candidate stays at the flip, ICP verifying two recovers the pose (higher ICP fitness wins)."""
+    R = euler_zyx(-1.0, 0.5, 0.8)
+    Y = view(drill, R)
+    flip = perturbed(axis_angle([0.0, 0.0, 1.0], np.pi) @ R, T_GT, 0.0, 0.0)  # 180° about the view axis
+    near = perturbed(R, T_GT, 6.0, 10.0)
+
+    class Ranked(FixedPose):
+        def register(self, model, target, init=None):
+            res = super().register(model, target, init)
+            res.candidates = np.stack([flip, near])  # (2, 4, 4) best first, the pose itself first
+            return res
+
+    one = Refined(Ranked(flip), candidates=1).register(drill, Y)
+    two = Refined(Ranked(flip), candidates=2).register(drill, Y)
+    assert errors(one, R)[0] > 90.0
+    rot, trans = errors(two, R)
+    assert rot < 1.5 and trans < 3.0, (rot, trans)
+    assert two.fitness > one.fitness
+    with pytest.raises(ValueError, match="candidates"):
+        Refined(Ranked(flip), candidates=0)
+
+
 def test_refine_keeps_batches_batched(drill):
     R = euler_zyx(-1.0, 0.5, 0.8)
     Y = view(drill, R)
@@ -209,6 +233,9 @@ def test_registry_rejects_bad_requests(tmp_path):
         make_method("icp", hypotheses=24)
     with pytest.raises(PoseregError, match="--icp must be one of"):
         make_method("icp", icp="sideways")
+    with pytest.raises(PoseregError, match="--icp-candidates must be >= 1, got 0"):
+        make_method("ransac+icp", icp_candidates=0)
+    assert make_method("ransac+icp", icp_candidates=5).candidates == 5
 
 
 def _ppf_available() -> bool:

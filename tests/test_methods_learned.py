@@ -82,6 +82,11 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
         assert (err < 1e-4) == want_exact
         if want_exact:
             assert r.fitness == 1.0 and np.linalg.norm(r.t - t_gt) < 0.05 * obj.diameter
+            # every hypothesis comes back as a candidate, the kept pose first, then the others
+            assert r.candidates.shape == (24, 4, 4)
+            np.testing.assert_allclose(r.candidates[0], r.transformation)
+            errs = [rotation_error_deg(T[:3, :3], R_gt) for T in r.candidates]
+            assert errs[0] < 1e-4 and min(errs[1:]) >= 89.0  # the others are other cube rotations
 
 
 def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):

@@ -17,6 +17,14 @@ Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | 
 Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
 UseICP = Annotated[bool, typer.Option("--icp", help="Refine with Open3D ICP (20 mm).")]
 ICPMode = Annotated[str, typer.Option("--icp-mode", help="ICP objective: point | plane.")]
+ICPCandidates = Annotated[
+    int,
+    typer.Option(
+        "--icp-candidates",
+        help="With --icp: refine the method's K best-ranked poses (learned: rotation hypotheses), keep the "
+        "best ICP fit.",
+    ),
+]
 Hypotheses = Annotated[
     int | None, typer.Option("--hypotheses", help="Learned methods: 1 or 24 rotation hypotheses.")
 ]
@@ -41,6 +49,7 @@ class MethodOptions:
     checkpoint: Path | None
     icp: bool
     icp_mode: str
+    icp_candidates: int
     hypotheses: int | None
     device: str
     precision: str
@@ -57,6 +66,7 @@ class MethodOptions:
             self.method,
             checkpoint=self.checkpoint,
             icp=self.icp_mode if self.icp else None,
+            icp_candidates=self.icp_candidates,
             device=self.device,
             seed=self.seed,
             **learned,

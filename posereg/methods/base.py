@@ -28,6 +28,9 @@ class RegistrationResult:
     match_points: np.ndarray | None = None
     fitness: float | None = None  # inlier fraction of the target (Open3D's definition), if known
     timings: dict[str, float] = field(default_factory=dict)  # seconds per stage, e.g. network, icp
+    # (H, 4, 4) model→camera poses the method also considered, best first by its own ranking (the first is
+    # the pose above): e.g. one per rotation hypothesis; refinement may verify several (methods/refine.py)
+    candidates: np.ndarray | None = None
 
     @property
     def transformation(self) -> np.ndarray:

@@ -8,8 +8,9 @@ G_h and every (pair, hypothesis) runs in one batched forward pass; the network e
 network trained on a limited relative-rotation range (the ``cpu`` preset) covers SO(3). The kept hypothesis is
 the one with the highest *fitness* — the fraction of target points with a transformed source point within
 ``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
-ties broken by the network's confidence. ``init`` (a 4×4 pose), when given, replaces the hypotheses by its
-rotation.
+ties broken by the network's confidence; every hypothesis's pose comes back, in that order, as the result's
+``candidates`` (ICP refinement can verify the first few: :mod:`posereg.methods.refine`). ``init`` (a 4×4
+pose), when given, replaces the hypotheses by its rotation.
 
 CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default: torch's, one
 per core). Every op of a pair is small (a 3 MB score map), so on cores shared with other work each OpenMP
@@ -163,7 +164,7 @@ class LearnedMethod(RegistrationMethod):
             tau.append(self.assign_ratio * m.diameter * M_PER_MM)
             rots = self.rotations if init is None else np.asarray(init)[None, :3, :3]
             jobs += [(p, G) for G in rots]
-        results: list[tuple | None] = [None] * len(models)
+        results: list[list[tuple]] = [[] for _ in models]  # per pair: (key, R, t, matches) per hypothesis
         dev, dt = self.device, torch.float32
         net_time = 0.0
         for c in range(0, len(jobs), self.batch_size):
@@ -182,13 +183,16 @@ class LearnedMethod(RegistrationMethod):
             t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
             conf = pred.confidence.cpu().numpy()
             for b, (p, _) in enumerate(chunk):
-                key = (float(fit[b]), float(conf[b]))
-                if results[p] is None or key > results[p][0]:
-                    results[p] = (key, R[b], t[b], pred.matches[b].cpu().numpy())
+                results[p].append(((float(fit[b]), float(conf[b])), R[b], t[b], pred.matches[b]))
         out = []
         per_pair = net_time / max(len(models), 1)
-        for p, r in enumerate(results):
-            (fit_p, conf_p), R, t, matches = r
+        for p, ranked in enumerate(results):
+            ranked.sort(key=lambda r: r[0], reverse=True)  # best (fitness, confidence) first; stable on ties
+            (fit_p, conf_p), R, t, matches = ranked[0]
+            matches = matches.cpu().numpy()
+            candidates = np.tile(np.eye(4), (len(ranked), 1, 1))  # (H, 4, 4)
+            candidates[:, :3, :3] = [r[1] for r in ranked]
+            candidates[:, :3, 3] = [r[2] for r in ranked]
             matches = (
                 (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
                 .astype(np.int64)
@@ -206,6 +210,7 @@ class LearnedMethod(RegistrationMethod):
                     match_points=points,
                     fitness=fit_p,
                     timings={"network": per_pair},
+                    candidates=candidates,
                 )
             )
         return out

@@ -4,6 +4,12 @@
 or point-to-plane on the mesh normals) initialised with its pose. Batched methods stay batched:
 the inner :meth:`register_batch` runs first, ICP per instance after. The score becomes the ICP
 fitness (inlier fraction of the target within ``max_distance_mm``), comparable across methods.
+
+Verification (``candidates`` K > 1): a method that returns ranked alternative poses (the learned methods:
+one per rotation hypothesis) gets ICP from each of its first K, and the refined pose with the highest ICP
+fitness (then lowest inlier RMSE) is kept. On a `prepare synth` test split the `cpu` DCP-MN's own pick
+was within ICP's reach less often than its 2nd/3rd (R < 10° after ICP: 44 % from the pick, 53 % from
+the best of 3, 69 % from the best hypothesis; docs/EXPERIMENTS.md). Methods with one pose are unaffected.
 """
 
 from __future__ import annotations
@@ -30,9 +36,13 @@ class Refined(RegistrationMethod):
         max_distance_mm: float = 20.0,
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
+        candidates: int = 3,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
+        if candidates < 1:
+            raise ValueError(f"candidates must be at least 1, got {candidates}")
+        self.candidates = int(candidates)
         self.method = method
         self.mode = mode
         self.max_distance_mm = float(max_distance_mm)
@@ -43,17 +53,21 @@ class Refined(RegistrationMethod):
     def refine(
         self, model: ObjectModel, target: np.ndarray, coarse: RegistrationResult
     ) -> RegistrationResult:
-        """ICP from ``coarse``'s pose."""
+        """ICP from ``coarse``'s pose, or from each of its first ``candidates`` poses, keeping the best."""
         t0 = time.perf_counter()
         scene, _ = scene_cloud(target)
-        T, res = run_icp(
-            scene,
-            self.surfaces.get(model),
-            coarse.transformation,
-            (self.max_distance_mm,),
-            self.mode,
-            self.max_iterations,
-        )
+        starts = [coarse.transformation]
+        if coarse.candidates is not None and self.candidates > 1:
+            starts += list(coarse.candidates[1 : self.candidates])  # the first candidate is the pose itself
+        best = None
+        for init in starts:
+            T_i, res_i = run_icp(
+                scene, self.surfaces.get(model), init, (self.max_distance_mm,), self.mode, self.max_iterations
+            )
+            key = (res_i.fitness, -res_i.inlier_rmse)
+            if best is None or key > best[0]:  # ties keep the earlier (better-ranked) start
+                best = (key, T_i, res_i)
+        _, T, res = best
         dt = time.perf_counter() - t0
         return RegistrationResult(
             R=T[:3, :3].copy(),

@@ -61,19 +61,23 @@ def make_method(
     icp: str | None = None,
     device: str = "auto",
     seed: int = 0,
+    icp_candidates: int = 3,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally ICP-refined.
 
     name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
-    checkpoint file (a learned method). icp: None, 'point' or 'plane'. opts: learned-method options
-    (hypotheses, batch_size).
+    checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
+    method's ranked poses ICP verifies (:class:`~posereg.methods.refine.Refined`). opts: learned-method
+    options (hypotheses, batch_size, threads, precision).
     """
     base = name[: -len(ICP_SUFFIX)] if name.endswith(ICP_SUFFIX) else name
     if name.endswith(ICP_SUFFIX):
         icp = icp or "point"
     if icp is not None and icp not in ICP_MODES:
         raise PoseregError(f"--icp must be one of {', '.join(ICP_MODES)}, got {icp!r}")
+    if icp_candidates < 1:
+        raise PoseregError(f"--icp-candidates must be >= 1, got {icp_candidates}")
     opts = {k: v for k, v in opts.items() if v is not None}
     if base in LEARNED:
         method = _learned(base, checkpoint, device, seed, opts)
@@ -89,4 +93,4 @@ def make_method(
         method = _learned("checkpoint", base, device, seed, opts)
     else:
         raise PoseregError(f"unknown method {base!r}; choose one of {', '.join(METHODS)} (optionally +icp)")
-    return Refined(method, mode=icp) if icp is not None else method
+    return Refined(method, mode=icp, candidates=icp_candidates) if icp is not None else method
