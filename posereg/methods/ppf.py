@@ -37,7 +37,7 @@ def _with_normals(pcd: o3d.geometry.PointCloud) -> np.ndarray:
 
 
 class PPFMethod(RegistrationMethod):
-    """PPF voting (model hash table trained once per obj_id), best-voted pose kept.
+    """PPF voting (model hash table trained once per obj_id), best-voted pose kept, the others as candidates.
 
     Sampling and distance steps are relative to the model diameter, as in OpenCV; the score is the
     Open3D fitness of the pose on the scene at the feature voxel (comparable to fgr/ransac).
@@ -77,7 +77,8 @@ class PPFMethod(RegistrationMethod):
         scene = scene_features(target, model.diameter, self.features)
         t2 = time.perf_counter()
         poses = det.match(_with_normals(scene.pcd), self.scene_sample_step, self.sampling_step)
-        T = np.asarray(poses[0].pose, np.float64).reshape(4, 4) if poses else np.eye(4)  # model → camera
+        ranked = [np.asarray(p.pose, np.float64).reshape(4, 4) for p in poses]  # model → camera, by votes
+        T = ranked[0] if ranked else np.eye(4)
         ev = o3d.pipelines.registration.evaluate_registration(scene.pcd, surface, scene.voxel, invert(T))
         t3 = time.perf_counter()
         return RegistrationResult(
@@ -87,4 +88,5 @@ class PPFMethod(RegistrationMethod):
             matches=None,
             fitness=float(ev.fitness) if poses else 0.0,
             timings={"model": t1 - t0, "features": t2 - t1, "register": t3 - t2},
+            candidates=np.stack(ranked) if ranked else None,  # (P, 4, 4) clustered poses, most votes first
         )
