@@ -7,7 +7,8 @@
    from) and a held-out test split (the synthetic table). Without ../shared/data the procedural objects
    are used and the real tables are skipped.
 2. Training: DCP-MN (the paper's model), its ablations (``--norm batch``: no Match Normalization;
-   ``--loss svd``: DCP's SVD loss), IDAM-MN and IDAM(FPFH), all on the same cache, same budget.
+   ``--loss svd``: DCP's SVD loss), IDAM-MN and IDAM(FPFH), all on the same cache; each ablation pair at one
+   budget (DCP-MN/DCP-BN: ``Mode.main_iterations``; DCP-MN-short/SVD and the IDAMs: ``Mode.iterations``).
 3. Export + evaluate, per test set (real LM-O frame, real YCB-V frames, synthetic test): every method
    row on the same target clouds; BOP19 VSD/MSSD/MSPD/AR, rotation/translation mAP, ADD, median ms per
    instance, predicted / true-inlier matches (< 20 mm after the GT pose) for the learned methods.
