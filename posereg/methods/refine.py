@@ -59,11 +59,10 @@ class Refined(RegistrationMethod):
         starts = [coarse.transformation]
         if coarse.candidates is not None and self.candidates > 1:
             starts += list(coarse.candidates[1 : self.candidates])  # the first candidate is the pose itself
-        best = None
+        surface = self.surfaces.get(model)
+        distances, best = (self.max_distance_mm,), None
         for init in starts:
-            T_i, res_i = run_icp(
-                scene, self.surfaces.get(model), init, (self.max_distance_mm,), self.mode, self.max_iterations
-            )
+            T_i, res_i = run_icp(scene, surface, init, distances, self.mode, self.max_iterations)
             key = (res_i.fitness, -res_i.inlier_rmse)
             if best is None or key > best[0]:  # ties keep the earlier (better-ranked) start
                 best = (key, T_i, res_i)
