@@ -15,14 +15,16 @@ from posereg.methods.base import RegistrationMethod
 
 Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
 Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
-UseICP = Annotated[bool, typer.Option("--icp", help="Refine with Open3D ICP (20 mm).")]
+UseICP = Annotated[
+    bool, typer.Option("--icp", help="Verify and refine with ICP (coarse 80→20 mm, Open3D ICP 20→10 mm).")
+]
 ICPMode = Annotated[str, typer.Option("--icp-mode", help="ICP objective: point | plane.")]
 ICPCandidates = Annotated[
     int,
     typer.Option(
         "--icp-candidates",
-        help="With --icp: refine the method's K best-ranked poses (learned: rotation hypotheses), keep the "
-        "best ICP fit.",
+        help="With --icp: align the method's K best-ranked poses (learned: rotation hypotheses, PPF: pose "
+        "clusters) coarsely, refine the best 3 with ICP, keep the best fit.",
     ),
 ]
 Hypotheses = Annotated[

@@ -103,7 +103,7 @@ def register(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_mode: mo.ICPMode = "point",
-    icp_candidates: mo.ICPCandidates = 3,
+    icp_candidates: mo.ICPCandidates = 24,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",

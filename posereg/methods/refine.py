@@ -1,15 +1,22 @@
 """ICP refinement that composes with any registration method (DESIGN.md §4).
 
-``Refined(method)`` runs the method, then Open3D ICP (point-to-point, 20 mm, as the official code;
-or point-to-plane on the mesh normals) initialised with its pose. Batched methods stay batched:
-the inner :meth:`register_batch` runs first, ICP per instance after. The score becomes the ICP
-fitness (inlier fraction of the target within ``max_distance_mm``), comparable across methods.
+``Refined(method)`` runs the method, then verifies and refines its poses against the model:
 
-Verification (``candidates`` K > 1): a method that returns ranked alternative poses (the learned methods:
-one per rotation hypothesis) gets ICP from each of its first K, and the refined pose with the highest ICP
-fitness (then lowest inlier RMSE) is kept. On a `prepare synth` test split the `cpu` DCP-MN's own pick
-was within ICP's reach less often than its 2nd/3rd (R < 10° after ICP: 44 % from the pick, 53 % from
-the best of 3, 69 % from the best hypothesis; docs/EXPERIMENTS.md). Methods with one pose are unaffected.
+1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
+   (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
+   point-to-mesh ICP on 128 of the scene points at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
+2. **Rank**: by the fraction of scene points within ``max_distance_mm``/2 of the mesh (then their mean
+   truncated distance); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
+3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) from
+   the best ``keep``, at ``max_distance_mm`` then half of it, on all scene points; the best by the same
+   ranking is the pose.
+
+Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
+The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
+methods. Why this design: on a `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses)
+one Open3D ICP at 20 mm from the network's pick put 46 % under 10°, the same from its top 3 54 %, and the
+scheme above 76 % at ≈ 0.12 s per instance (docs/EXPERIMENTS.md); the right pose is often not the
+network's first pick but is within a wider ICP basin of one of its hypotheses.
 """
 
 from __future__ import annotations
@@ -22,12 +29,16 @@ import numpy as np
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult
 from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud
+from posereg.methods.verify import MeshDistanceCache, align_batch, distinct, mesh_fitness
 
 ICP_MODES = ("point", "plane")
+COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
+COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
+COARSE_ITERATIONS = 8  # closest-point + Kabsch steps per coarse stage
 
 
 class Refined(RegistrationMethod):
-    """``method`` followed by ICP; timings gain 'icp', matches (and match_points) are the inner method's."""
+    """``method`` followed by verification + ICP; timings gain 'icp', matches are the inner method's."""
 
     def __init__(
         self,
@@ -36,45 +47,58 @@ class Refined(RegistrationMethod):
         max_distance_mm: float = 20.0,
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
-        candidates: int = 3,
+        candidates: int = 24,
+        keep: int = 3,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
-        if candidates < 1:
-            raise ValueError(f"candidates must be at least 1, got {candidates}")
+        if candidates < 1 or keep < 1:
+            raise ValueError(f"candidates and keep must be at least 1, got {candidates}, {keep}")
         self.candidates = int(candidates)
+        self.keep = int(keep)
         self.method = method
         self.mode = mode
         self.max_distance_mm = float(max_distance_mm)
         self.max_iterations = max_iterations
         self.surfaces = SurfaceCache(surface)
+        self.meshes = MeshDistanceCache()
         self.name = f"{method.name}+icp" + ("-plane" if mode == "plane" else "")
 
     def refine(
         self, model: ObjectModel, target: np.ndarray, coarse: RegistrationResult
     ) -> RegistrationResult:
-        """ICP from ``coarse``'s pose, or from each of its first ``candidates`` poses, keeping the best."""
+        """Coarse alignment of the first ``candidates`` poses, then fine ICP from the best ``keep``."""
         t0 = time.perf_counter()
         scene, _ = scene_cloud(target)
-        starts = [coarse.transformation]
+        points = np.asarray(scene.points)  # (P, 3) distinct target points, camera frame, mm
+        starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
-            starts += list(coarse.candidates[1 : self.candidates])  # the first candidate is the pose itself
-        surface = self.surfaces.get(model)
-        distances, best = (self.max_distance_mm,), None
-        for init in starts:
-            T_i, res_i = run_icp(scene, surface, init, distances, self.mode, self.max_iterations)
-            key = (res_i.fitness, -res_i.inlier_rmse)
-            if best is None or key > best[0]:  # ties keep the earlier (better-ranked) start
-                best = (key, T_i, res_i)
-        _, T, res = best
+            starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
+        mesh, d = self.meshes.get(model), self.max_distance_mm
+        rng = np.random.default_rng(0)  # the subset depends on the cloud only
+        sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
+        aligned = align_batch(mesh, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
+        inliers, spread = mesh_fitness(mesh, points, aligned, d / 2)  # (H,), (H,)
+        order = np.lexsort((spread, -inliers))  # stable: ties keep the better-ranked start
+        picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
+        surface, best = self.surfaces.get(model), None
+        for i in picks:
+            T_i, _ = run_icp(scene, surface, aligned[i], (d, d / 2), self.mode, self.max_iterations)
+            f, s = mesh_fitness(mesh, points, T_i[None], d / 2)
+            key = (float(f[0]), -float(s[0]))
+            if best is None or key > best[0]:  # ties keep the earlier (better-ranked) pick
+                best = (key, T_i)
+        assert best is not None
+        T = best[1]
+        fitness = float(mesh_fitness(mesh, points, T[None], d)[0][0])
         dt = time.perf_counter() - t0
         return RegistrationResult(
             R=T[:3, :3].copy(),
             t=T[:3, 3].copy(),
-            score=float(res.fitness),
+            score=fitness,
             matches=coarse.matches,
             match_points=coarse.match_points,
-            fitness=float(res.fitness),
+            fitness=fitness,
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
         )
 

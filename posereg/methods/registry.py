@@ -61,15 +61,15 @@ def make_method(
     icp: str | None = None,
     device: str = "auto",
     seed: int = 0,
-    icp_candidates: int = 3,
+    icp_candidates: int = 24,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally ICP-refined.
 
     name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
     checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
-    method's ranked poses ICP verifies (:class:`~posereg.methods.refine.Refined`). opts: learned-method
-    options (hypotheses, batch_size, threads, precision).
+    method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: all 24
+    rotation hypotheses). opts: learned-method options (hypotheses, batch_size, threads, precision).
     """
     base = name[: -len(ICP_SUFFIX)] if name.endswith(ICP_SUFFIX) else name
     if name.endswith(ICP_SUFFIX):

@@ -1,0 +1,110 @@
+"""Candidate verification against the model mesh: many starting poses, one kept (methods/refine.py).
+
+A learned method returns one pose per rotation hypothesis; the right one is often not its first pick but
+lies within ICP's reach. Running Open3D ICP from all of them is slow because every ``registration_icp``
+call rebuilds a KD-tree of the model surface (≈ 3.5 ms for 13k points, more than an iteration costs).
+Here the mesh goes into an Open3D ``RaycastingScene`` once per object (a BVH answering closest-point
+queries), so all H starts are aligned together: one closest-point query of H·P points per iteration and
+a batched Kabsch. Distances to the exact mesh also make the ranking fitness free of sampling noise.
+
+On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
+ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
+ranked by the fraction of scene points within 10 mm of the mesh, 79 %.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from posereg._open3d import o3d
+from posereg.bop.types import ObjectModel
+from posereg.methods.icp import model_key
+from posereg.models.kabsch import weighted_kabsch
+
+
+class MeshDistance:
+    """Closest points on one model mesh (model frame, mm), from a BVH built once."""
+
+    def __init__(self, model: ObjectModel):
+        mesh = o3d.t.geometry.TriangleMesh()
+        mesh.vertex.positions = o3d.core.Tensor(np.asarray(model.vertices, np.float32))
+        mesh.triangle.indices = o3d.core.Tensor(np.asarray(model.faces, np.int32))
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(mesh)
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (..., 3) model frame → closest mesh points (..., 3) and their distances (...), mm."""
+        q = o3d.core.Tensor(np.ascontiguousarray(points.reshape(-1, 3), np.float32))
+        c = self._scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
+        c = c.reshape(points.shape)
+        return c, np.linalg.norm(c - points, axis=-1)
+
+
+class MeshDistanceCache:
+    """One :class:`MeshDistance` per model (the BVH is the expensive part)."""
+
+    def __init__(self):
+        self._meshes: dict[tuple, MeshDistance] = {}
+
+    def get(self, model: ObjectModel) -> MeshDistance:
+        key = model_key(model)
+        if key not in self._meshes:
+            self._meshes[key] = MeshDistance(model)
+        return self._meshes[key]
+
+
+def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """Camera-frame points (P, 3) seen from model→camera poses (H, 4, 4) → (H, P, 3) model frame."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
+    return np.einsum("hpj,hjk->hpk", points[None] - t[:, None], R)  # (p − t) R = Rᵀ(p − t)
+
+
+def mesh_fitness(
+    mesh: MeshDistance, points: np.ndarray, poses: np.ndarray, tau_mm: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per pose: the fraction of points (P, 3) within tau of the mesh (H,) and their mean distance
+    truncated at tau (H,), the tie-breaker (lower is better)."""
+    _, d = mesh.closest(to_model_frame(points, poses))  # (H, P)
+    return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
+
+
+def align_batch(
+    mesh: MeshDistance,
+    points: np.ndarray,
+    starts: np.ndarray,
+    distances_mm: tuple[float, ...],
+    iterations: int,
+) -> np.ndarray:
+    """Point-to-mesh ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
+
+    One stage per distance (pairs farther than it are dropped), ``iterations`` closest-point + Kabsch
+    steps each. A start with fewer than 3 pairs in a stage keeps its pose.
+    """
+    poses = np.array(starts, np.float64)  # (H, 4, 4)
+    y = torch.from_numpy(np.asarray(points, np.float64))  # (P, 3) camera frame
+    H, P = len(poses), len(points)
+    for dist in distances_mm:
+        for _ in range(iterations):
+            q = to_model_frame(np.asarray(points, np.float64), poses)  # (H, P, 3)
+            c, d = mesh.closest(q)  # (H, P, 3) model frame, (H, P)
+            w = torch.from_numpy((d < dist).astype(np.float64))  # (H, P)
+            R, t = weighted_kabsch(torch.from_numpy(c), y.expand(H, P, 3), w)  # camera ≈ R · mesh + t
+            ok = (w.sum(1) >= 3).numpy()  # (H,)
+            poses[ok, :3, :3] = R.numpy()[ok]
+            poses[ok, :3, 3] = t.numpy()[ok]
+    return poses
+
+
+def distinct(poses: np.ndarray, diameter: float, deg: float = 5.0, rel: float = 0.05) -> list[int]:
+    """Indices of poses (H, 4, 4), in order, dropping any within ``deg`` and rel·diameter of a kept one."""
+    kept: list[int] = []
+    for i, T in enumerate(poses):
+        for j in kept:
+            c = 0.5 * (np.trace(T[:3, :3] @ poses[j, :3, :3].T) - 1.0)
+            near_R = np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) <= deg
+            if near_R and np.linalg.norm(T[:3, 3] - poses[j, :3, 3]) <= rel * diameter:
+                break
+        else:
+            kept.append(i)
+    return kept

@@ -1,0 +1,84 @@
+"""Candidate verification against the mesh (posereg.methods.verify): distances, batched ICP, dedup."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from posereg.bop.types import ObjectModel
+from posereg.geometry.clouds import target_cloud
+from posereg.geometry.render import DepthRenderer
+from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
+from posereg.methods.verify import MeshDistance, align_batch, distinct, mesh_fitness, to_model_frame
+from posereg.synth.objects import make_object
+
+K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
+
+
+def pose(R: np.ndarray, t) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3], T[:3, 3] = R, t
+    return T
+
+
+@pytest.fixture(scope="module")
+def square() -> ObjectModel:
+    """The unit square z = 0, 0 ≤ x, y ≤ 100 mm, two triangles."""
+    V = np.array([[0, 0, 0], [100, 0, 0], [100, 100, 0], [0, 100, 0]], float)
+    F = np.array([[0, 1, 2], [0, 2, 3]])
+    return ObjectModel(1, V, F, diameter_of(V))
+
+
+def test_to_model_frame_inverts_the_pose():
+    rng = np.random.default_rng(0)
+    P = rng.normal(size=(5, 3)) * 50  # (5, 3) model frame
+    poses = np.stack([pose(euler_zyx(*rng.uniform(-3, 3, 3)), rng.normal(size=3) * 100) for _ in range(3)])
+    cam = np.stack([P @ T[:3, :3].T + T[:3, 3] for T in poses])  # (3, 5, 3)
+    for h in range(3):
+        np.testing.assert_allclose(to_model_frame(cam[h], poses[h : h + 1])[0], P, atol=1e-9)
+
+
+def test_mesh_distance_and_fitness_match_hand_values(square):
+    mesh = MeshDistance(square)
+    pts = np.array([[50, 50, 3.0], [50, 50, -7.0], [130, 50, 0.0], [20, 80, 12.0]])  # model = camera frame
+    c, d = mesh.closest(pts)
+    np.testing.assert_allclose(d, [3.0, 7.0, 30.0, 12.0], atol=1e-4)
+    np.testing.assert_allclose(c[2], [100, 50, 0], atol=1e-4)
+    inliers, spread = mesh_fitness(mesh, pts, np.eye(4)[None], 10.0)
+    assert inliers[0] == pytest.approx(0.5)  # 3 and 7 mm are within 10 mm; 30 and 12 are not
+    assert spread[0] == pytest.approx((3 + 7 + 10 + 10) / 4, abs=1e-4)  # truncated at tau
+    # a pose moves the points into the model frame: lifting the square by 3 mm puts (50, 50, 3) on it
+    _, d_up = mesh.closest(to_model_frame(pts[:1], pose(np.eye(3), [0, 0, 3.0])[None]))
+    assert d_up[0, 0] == pytest.approx(0.0, abs=1e-4)
+
+
+def test_align_batch_recovers_the_pose_from_every_nearby_start():
+    model_mesh = make_object("drill", 200.0, np.random.default_rng(1))
+    V, F = np.asarray(model_mesh.vertices), np.asarray(model_mesh.faces)
+    model = ObjectModel(1, V, F, diameter_of(V))
+    R, t = euler_zyx(-1.0, 0.5, 0.8), np.array([30.0, -20.0, 700.0])
+    depth, label = DepthRenderer(K, 640, 480).render([(V, F)], [(R, t)])
+    Y = target_cloud(depth, label == 0, K, model.size, np.random.default_rng(0)).astype(np.float64)
+    starts = np.stack(
+        [
+            pose(axis_angle(ax, np.radians(15.0)) @ R, t + off)
+            for ax, off in [([1, 0, 0], [10, 0, 0]), ([0, 1, 0], [0, -10, 5]), ([0.3, 0.2, 1], [0, 0, -15])]
+        ]
+    )  # (3, 4, 4), 15° and 10–16 mm off
+    out = align_batch(MeshDistance(model), Y[:128], starts, (80.0, 40.0, 20.0), 8)
+    for T in out:
+        assert rotation_error_deg(T[:3, :3], R) < 2.0
+        assert np.linalg.norm(T[:3, 3] - t) < 3.0
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
+    # a start with no scene point within the distance keeps its pose
+    far = pose(np.eye(3), [5000.0, 0.0, 0.0])[None]
+    np.testing.assert_array_equal(align_batch(MeshDistance(model), Y, far, (20.0,), 3), far)
+
+
+def test_distinct_drops_near_duplicates_in_order():
+    R = euler_zyx(0.3, 0.2, 0.1)
+    a = pose(R, [0, 0, 500.0])
+    near = pose(axis_angle([0, 0, 1], np.radians(3.0)) @ R, [2.0, 0, 500.0])  # 3°, 2 mm
+    turned = pose(axis_angle([0, 0, 1], np.radians(20.0)) @ R, [0, 0, 500.0])
+    shifted = pose(R, [0, 0, 520.0])  # 20 mm > 5 % of 100
+    assert distinct(np.stack([a, near, turned, shifted, a]), diameter=100.0) == [0, 2, 3]
