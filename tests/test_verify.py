@@ -1,4 +1,4 @@
-"""Candidate verification against the mesh (posereg.methods.verify): distances, batched ICP, dedup."""
+"""Candidate verification (posereg.methods.verify): surface distances, batched ICP, dedup."""
 
 from __future__ import annotations
 
@@ -9,7 +9,8 @@ from posereg.bop.types import ObjectModel
 from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
-from posereg.methods.verify import MeshDistance, align_batch, distinct, mesh_fitness, to_model_frame
+from posereg.methods.icp import surface_cloud
+from posereg.methods.verify import SurfaceDistance, align_batch, distinct, surface_fitness, to_model_frame
 from posereg.synth.objects import make_object
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -22,11 +23,11 @@ def pose(R: np.ndarray, t) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
-def square() -> ObjectModel:
-    """The unit square z = 0, 0 ≤ x, y ≤ 100 mm, two triangles."""
-    V = np.array([[0, 0, 0], [100, 0, 0], [100, 100, 0], [0, 100, 0]], float)
-    F = np.array([[0, 1, 2], [0, 2, 3]])
-    return ObjectModel(1, V, F, diameter_of(V))
+def square() -> np.ndarray:
+    """Samples of the square z = 0, 0 ≤ x, y ≤ 100 mm on a 1 mm grid (101², 3)."""
+    g = np.arange(101.0)
+    x, y = np.meshgrid(g, g)
+    return np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], 1)
 
 
 def test_to_model_frame_inverts_the_pose():
@@ -38,17 +39,17 @@ def test_to_model_frame_inverts_the_pose():
         np.testing.assert_allclose(to_model_frame(cam[h], poses[h : h + 1])[0], P, atol=1e-9)
 
 
-def test_mesh_distance_and_fitness_match_hand_values(square):
-    mesh = MeshDistance(square)
+def test_surface_distance_and_fitness_match_hand_values(square):
+    surface = SurfaceDistance(square)
     pts = np.array([[50, 50, 3.0], [50, 50, -7.0], [130, 50, 0.0], [20, 80, 12.0]])  # model = camera frame
-    c, d = mesh.closest(pts)
+    c, d = surface.closest(pts)
     np.testing.assert_allclose(d, [3.0, 7.0, 30.0, 12.0], atol=1e-4)
     np.testing.assert_allclose(c[2], [100, 50, 0], atol=1e-4)
-    inliers, spread = mesh_fitness(mesh, pts, np.eye(4)[None], 10.0)
+    inliers, spread = surface_fitness(surface, pts, np.eye(4)[None], 10.0)
     assert inliers[0] == pytest.approx(0.5)  # 3 and 7 mm are within 10 mm; 30 and 12 are not
     assert spread[0] == pytest.approx((3 + 7 + 10 + 10) / 4, abs=1e-4)  # truncated at tau
     # a pose moves the points into the model frame: lifting the square by 3 mm puts (50, 50, 3) on it
-    _, d_up = mesh.closest(to_model_frame(pts[:1], pose(np.eye(3), [0, 0, 3.0])[None]))
+    _, d_up = surface.closest(to_model_frame(pts[:1], pose(np.eye(3), [0, 0, 3.0])[None]))
     assert d_up[0, 0] == pytest.approx(0.0, abs=1e-4)
 
 
@@ -65,14 +66,15 @@ def test_align_batch_recovers_the_pose_from_every_nearby_start():
             for ax, off in [([1, 0, 0], [10, 0, 0]), ([0, 1, 0], [0, -10, 5]), ([0.3, 0.2, 1], [0, 0, -15])]
         ]
     )  # (3, 4, 4), 15° and 10–16 mm off
-    out = align_batch(MeshDistance(model), Y[:128], starts, (80.0, 40.0, 20.0), 8)
+    surface = SurfaceDistance(np.asarray(surface_cloud(model, 200.0 / 40, 5000, 0).points))  # 5 mm spacing
+    out = align_batch(surface, Y[:128], starts, (80.0, 40.0, 20.0), 8)
     for T in out:
         assert rotation_error_deg(T[:3, :3], R) < 2.0
         assert np.linalg.norm(T[:3, 3] - t) < 3.0
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
     # a start with no scene point within the distance keeps its pose
     far = pose(np.eye(3), [5000.0, 0.0, 0.0])[None]
-    np.testing.assert_array_equal(align_batch(MeshDistance(model), Y, far, (20.0,), 3), far)
+    np.testing.assert_array_equal(align_batch(surface, Y, far, (20.0,), 3), far)
 
 
 def test_distinct_drops_near_duplicates_in_order():

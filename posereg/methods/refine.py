@@ -4,9 +4,10 @@
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
    (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
-   point-to-mesh ICP on 128 of the scene points at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
-2. **Rank**: by the fraction of scene points within ``max_distance_mm``/2 of the mesh (then their mean
-   truncated distance); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
+   point-to-point ICP of 128 scene points to a coarse surface sample at 4×, 2× and 1× ``max_distance_mm``
+   (8 steps each).
+2. **Rank**: by the fraction of scene points within ``max_distance_mm``/2 of the model surface (then their
+   mean truncated distance); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
 3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) from
    the best ``keep``, at ``max_distance_mm`` then half of it, on all scene points; the best by the same
    ranking is the pose.
@@ -28,13 +29,14 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult
-from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud
-from posereg.methods.verify import MeshDistanceCache, align_batch, distinct, mesh_fitness
+from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud, surface_cloud
+from posereg.methods.verify import SurfaceDistanceCache, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
-COARSE_ITERATIONS = 8  # closest-point + Kabsch steps per coarse stage
+COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
+COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
 
 
 class Refined(RegistrationMethod):
@@ -61,7 +63,11 @@ class Refined(RegistrationMethod):
         self.max_distance_mm = float(max_distance_mm)
         self.max_iterations = max_iterations
         self.surfaces = SurfaceCache(surface)
-        self.meshes = MeshDistanceCache()
+        p = COARSE_SURFACE
+        self.coarse = SurfaceDistanceCache(
+            lambda m: np.asarray(surface_cloud(m, p.voxel_rel * m.diameter, p.n_samples, p.seed).points)
+        )  # coarse-stage correspondences
+        self.fine = SurfaceDistanceCache(lambda m: np.asarray(self.surfaces.get(m).points))  # the ranking
         self.name = f"{method.name}+icp" + ("-plane" if mode == "plane" else "")
 
     def refine(
@@ -74,23 +80,23 @@ class Refined(RegistrationMethod):
         starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
-        mesh, d = self.meshes.get(model), self.max_distance_mm
+        near, fine, d = self.coarse.get(model), self.fine.get(model), self.max_distance_mm
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
-        aligned = align_batch(mesh, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
-        inliers, spread = mesh_fitness(mesh, points, aligned, d / 2)  # (H,), (H,)
+        aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
+        inliers, spread = surface_fitness(fine, points, aligned, d / 2)  # (H,), (H,)
         order = np.lexsort((spread, -inliers))  # stable: ties keep the better-ranked start
         picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         surface, best = self.surfaces.get(model), None
         for i in picks:
             T_i, _ = run_icp(scene, surface, aligned[i], (d, d / 2), self.mode, self.max_iterations)
-            f, s = mesh_fitness(mesh, points, T_i[None], d / 2)
+            f, s = surface_fitness(fine, points, T_i[None], d / 2)
             key = (float(f[0]), -float(s[0]))
             if best is None or key > best[0]:  # ties keep the earlier (better-ranked) pick
                 best = (key, T_i)
         assert best is not None
         T = best[1]
-        fitness = float(mesh_fitness(mesh, points, T[None], d)[0][0])
+        fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         dt = time.perf_counter() - t0
         return RegistrationResult(
             R=T[:3, :3].copy(),

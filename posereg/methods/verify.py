@@ -1,18 +1,21 @@
-"""Candidate verification against the model mesh: many starting poses, one kept (methods/refine.py).
+"""Candidate verification against the model surface: many starting poses, one kept (methods/refine.py).
 
 A learned method returns one pose per rotation hypothesis; the right one is often not its first pick but
 lies within ICP's reach. Running Open3D ICP from all of them is slow because every ``registration_icp``
 call rebuilds a KD-tree of the model surface (≈ 3.5 ms for 13k points, more than an iteration costs).
-Here the mesh goes into an Open3D ``RaycastingScene`` once per object (a BVH answering closest-point
-queries), so all H starts are aligned together: one closest-point query of H·P points per iteration and
-a batched Kabsch. Distances to the exact mesh also make the ranking fitness free of sampling noise.
+Here the surface samples go into an Open3D ``NearestNeighborSearch`` index once per object, so all H starts
+are aligned together: one nearest-neighbour query of H·P points per iteration and a batched Kabsch. (A
+``RaycastingScene`` of the mesh answers exact closest-point queries, but 4–5× slower on YCB-V's 15.7k-face
+meshes: 12–17 ms per 3072 queries.)
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
 ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
-ranked by the fraction of scene points within 10 mm of the mesh, 79 %.
+ranked by the fraction of scene points within 10 mm of the model, 76 %.
 """
 
 from __future__ import annotations
+
+from collections.abc import Callable
 
 import numpy as np
 import torch
@@ -23,35 +26,34 @@ from posereg.methods.icp import model_key
 from posereg.models.kabsch import weighted_kabsch
 
 
-class MeshDistance:
-    """Closest points on one model mesh (model frame, mm), from a BVH built once."""
+class SurfaceDistance:
+    """Nearest model-surface sample of query points (model frame, mm), from a KD-tree built once."""
 
-    def __init__(self, model: ObjectModel):
-        mesh = o3d.t.geometry.TriangleMesh()
-        mesh.vertex.positions = o3d.core.Tensor(np.asarray(model.vertices, np.float32))
-        mesh.triangle.indices = o3d.core.Tensor(np.asarray(model.faces, np.int32))
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(mesh)
+    def __init__(self, samples: np.ndarray):
+        self.samples = np.asarray(samples, np.float64)  # (S, 3) model frame, mm
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.samples.astype(np.float32)))
+        self._nns.knn_index()
 
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points (..., 3) model frame → closest mesh points (..., 3) and their distances (...), mm."""
+        """points (..., 3) model frame → nearest samples (..., 3) and their distances (...), mm."""
         q = o3d.core.Tensor(np.ascontiguousarray(points.reshape(-1, 3), np.float32))
-        c = self._scene.compute_closest_points(q)["points"].numpy().astype(np.float64)
-        c = c.reshape(points.shape)
+        idx, _ = self._nns.knn_search(q, 1)
+        c = self.samples[idx.numpy()[:, 0]].reshape(points.shape)
         return c, np.linalg.norm(c - points, axis=-1)
 
 
-class MeshDistanceCache:
-    """One :class:`MeshDistance` per model (the BVH is the expensive part)."""
+class SurfaceDistanceCache:
+    """One :class:`SurfaceDistance` per model; ``samples(model)`` gives its (S, 3) surface points."""
 
-    def __init__(self):
-        self._meshes: dict[tuple, MeshDistance] = {}
+    def __init__(self, samples: Callable[[ObjectModel], np.ndarray]):
+        self._samples = samples
+        self._index: dict[tuple, SurfaceDistance] = {}
 
-    def get(self, model: ObjectModel) -> MeshDistance:
+    def get(self, model: ObjectModel) -> SurfaceDistance:
         key = model_key(model)
-        if key not in self._meshes:
-            self._meshes[key] = MeshDistance(model)
-        return self._meshes[key]
+        if key not in self._index:
+            self._index[key] = SurfaceDistance(self._samples(model))
+        return self._index[key]
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -60,23 +62,23 @@ def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     return np.einsum("hpj,hjk->hpk", points[None] - t[:, None], R)  # (p − t) R = Rᵀ(p − t)
 
 
-def mesh_fitness(
-    mesh: MeshDistance, points: np.ndarray, poses: np.ndarray, tau_mm: float
+def surface_fitness(
+    surface: SurfaceDistance, points: np.ndarray, poses: np.ndarray, tau_mm: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Per pose: the fraction of points (P, 3) within tau of the mesh (H,) and their mean distance
+    """Per pose: the fraction of points (P, 3) within tau of the surface (H,) and their mean distance
     truncated at tau (H,), the tie-breaker (lower is better)."""
-    _, d = mesh.closest(to_model_frame(points, poses))  # (H, P)
+    _, d = surface.closest(to_model_frame(points, poses))  # (H, P)
     return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
 
 
 def align_batch(
-    mesh: MeshDistance,
+    surface: SurfaceDistance,
     points: np.ndarray,
     starts: np.ndarray,
     distances_mm: tuple[float, ...],
     iterations: int,
 ) -> np.ndarray:
-    """Point-to-mesh ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
+    """Point-to-point ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
     One stage per distance (pairs farther than it are dropped), ``iterations`` closest-point + Kabsch
     steps each. A start with fewer than 3 pairs in a stage keeps its pose.
@@ -87,9 +89,9 @@ def align_batch(
     for dist in distances_mm:
         for _ in range(iterations):
             q = to_model_frame(np.asarray(points, np.float64), poses)  # (H, P, 3)
-            c, d = mesh.closest(q)  # (H, P, 3) model frame, (H, P)
+            c, d = surface.closest(q)  # (H, P, 3) model frame, (H, P)
             w = torch.from_numpy((d < dist).astype(np.float64))  # (H, P)
-            R, t = weighted_kabsch(torch.from_numpy(c), y.expand(H, P, 3), w)  # camera ≈ R · mesh + t
+            R, t = weighted_kabsch(torch.from_numpy(c), y.expand(H, P, 3), w)  # camera ≈ R · model + t
             ok = (w.sum(1) >= 3).numpy()  # (H,)
             poses[ok, :3, :3] = R.numpy()[ok]
             poses[ok, :3, 3] = t.numpy()[ok]

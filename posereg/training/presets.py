@@ -24,11 +24,12 @@ included): tiny ≈ 166 samples per CPU-second; cpu ≈ 37–40 samples/s with 2
 min for its 7000 steps (``--norm batch``: 46, 21 min); paper ≈ 0.5 (batch 2), i.e. ≈ 540 CPU-hours for its 30k
 × 32 samples. What the ``cpu`` budget buys on the 300 held-out full-rotation instances of the stand-alone
 synthetic pairs (bench/synth_pairs.py, train_synth.py, eval_synth.py; docs/EXPERIMENTS.md): the 24 hypotheses
-+ ICP (``register --hypotheses 24 --icp``) put 78 % under 10° (median 0.56°), the network alone over the
-hypotheses 42 % (median 11.5°), with 23.4 predicted / 15.1 true matches per pair; trained the same way,
-``--norm batch`` gives 27 %, 7 % and 12.1 / 3.0. 1500 steps (the benchmark's budget for its networks other
-than DCP-MN/DCP-BN) give 35 %. On the harder test split of a ``posereg prepare synth`` dataset (several
-objects, occluders, sensor noise) the 7000 steps give 54 % after ICP, ``--norm batch`` 21 %.
++ ICP (``register --hypotheses 24 --icp``, with the earlier ICP from the network's pick alone) put 78 % under
+10° (median 0.56°), the network alone over the hypotheses 42 % (median 11.5°), with 23.4 predicted / 15.1 true
+matches per pair; trained the same way, ``--norm batch`` gives 27 %, 7 % and 12.1 / 3.0. 1500 steps (the
+benchmark's budget for its networks other than DCP-MN/DCP-BN) give 35 %. On the harder test split of a
+``posereg prepare synth`` dataset (several objects, occluders, sensor noise) the 7000 steps give 76 % after
+ICP's verification of all 24 hypotheses (methods/refine.py), ``--norm batch`` 53 %.
 """
 
 from __future__ import annotations
