@@ -36,6 +36,7 @@ ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
 COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
+FINE_SCALES = (1.0, 0.5)  # Open3D ICP stages' distances, × max_distance_mm
 COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
 
 
@@ -89,7 +90,9 @@ class Refined(RegistrationMethod):
         picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         surface, best = self.surfaces.get(model), None
         for i in picks:
-            T_i, _ = run_icp(scene, surface, aligned[i], (d, d / 2), self.mode, self.max_iterations)
+            T_i, _ = run_icp(
+                scene, surface, aligned[i], tuple(s * d for s in FINE_SCALES), self.mode, self.max_iterations
+            )
             f, s = surface_fitness(fine, points, T_i[None], d / 2)
             key = (float(f[0]), -float(s[0]))
             if best is None or key > best[0]:  # ties keep the earlier (better-ranked) pick
