@@ -16,7 +16,7 @@ Batched methods stay batched: the inner :meth:`register_batch` runs first, refin
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
 methods. Why this design: on a `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses)
 one Open3D ICP at 20 mm from the network's pick put 46 % under 10°, the same from its top 3 54 %, and the
-scheme above 76 % at ≈ 0.12 s per instance (docs/EXPERIMENTS.md); the right pose is often not the
+scheme above 77 % at ≈ 0.15 s per instance (docs/EXPERIMENTS.md); the right pose is often not the
 network's first pick but is within a wider ICP basin of one of its hypotheses.
 """
 

@@ -10,7 +10,7 @@ meshes: 12–17 ms per 3072 queries.)
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
 ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
-ranked by the fraction of scene points within 10 mm of the model, 76 %.
+ranked by the fraction of scene points within 10 mm of the model, 77 %.
 """
 
 from __future__ import annotations
