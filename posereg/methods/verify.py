@@ -80,7 +80,7 @@ def align_batch(
 ) -> np.ndarray:
     """Point-to-point ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
-    One stage per distance (pairs farther than it are dropped), ``iterations`` closest-point + Kabsch
+    One stage per distance (pairs farther than it are dropped), ``iterations`` nearest-neighbour + Kabsch
     steps each. A start with fewer than 3 pairs in a stage keeps its pose.
     """
     poses = np.array(starts, np.float64)  # (H, 4, 4)
