@@ -9,8 +9,8 @@ from posereg.bop.types import ObjectModel
 from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
-from posereg.methods.icp import surface_cloud
-from posereg.methods.verify import SurfaceDistance, align_batch, distinct, surface_fitness, to_model_frame
+from posereg.methods.icp import SurfaceDistance, surface_cloud
+from posereg.methods.verify import align_batch, distinct, surface_fitness, to_model_frame
 from posereg.synth.objects import make_object
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])

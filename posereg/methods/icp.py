@@ -53,12 +53,29 @@ def surface_cloud(model: ObjectModel, voxel_mm: float, n: int, seed: int) -> o3d
     return pcd
 
 
+class SurfaceDistance:
+    """Nearest model-surface sample of query points (model frame, mm), from a KD-tree built once."""
+
+    def __init__(self, samples: np.ndarray):
+        self.samples = np.asarray(samples, np.float64)  # (S, 3) model frame, mm
+        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.samples.astype(np.float32)))
+        self._nns.knn_index()
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (..., 3) model frame → nearest samples (..., 3) and their distances (...), mm."""
+        q = o3d.core.Tensor(np.ascontiguousarray(points.reshape(-1, 3), np.float32))
+        idx, _ = self._nns.knn_search(q, 1)
+        c = self.samples[idx.numpy()[:, 0]].reshape(points.shape)
+        return c, np.linalg.norm(c - points, axis=-1)
+
+
 class SurfaceCache:
     """Per-model dense surface clouds, built once per obj_id (the expensive part of every call)."""
 
     def __init__(self, params: SurfaceParams = SurfaceParams()):
         self.params = params
         self._clouds: dict[tuple, o3d.geometry.PointCloud] = {}
+        self._index: dict[tuple, SurfaceDistance] = {}
 
     def get(self, model: ObjectModel) -> o3d.geometry.PointCloud:
         key = model_key(model)
@@ -66,6 +83,13 @@ class SurfaceCache:
             p = self.params
             self._clouds[key] = surface_cloud(model, p.voxel_rel * model.diameter, p.n_samples, p.seed)
         return self._clouds[key]
+
+    def index(self, model: ObjectModel) -> SurfaceDistance:
+        """Nearest-neighbour index of :meth:`get`'s points, built once (candidate verification)."""
+        key = model_key(model)
+        if key not in self._index:
+            self._index[key] = SurfaceDistance(np.asarray(self.get(model).points))
+        return self._index[key]
 
 
 def scene_cloud(target: np.ndarray) -> tuple[o3d.geometry.PointCloud, np.ndarray]:

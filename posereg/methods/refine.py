@@ -29,8 +29,8 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult
-from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud, surface_cloud
-from posereg.methods.verify import SurfaceDistanceCache, align_batch, distinct, surface_fitness
+from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud
+from posereg.methods.verify import align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
@@ -63,12 +63,8 @@ class Refined(RegistrationMethod):
         self.mode = mode
         self.max_distance_mm = float(max_distance_mm)
         self.max_iterations = max_iterations
-        self.surfaces = SurfaceCache(surface)
-        p = COARSE_SURFACE
-        self.coarse = SurfaceDistanceCache(
-            lambda m: np.asarray(surface_cloud(m, p.voxel_rel * m.diameter, p.n_samples, p.seed).points)
-        )  # coarse-stage correspondences
-        self.fine = SurfaceDistanceCache(lambda m: np.asarray(self.surfaces.get(m).points))  # the ranking
+        self.surfaces = SurfaceCache(surface)  # Open3D ICP and the ranking
+        self.coarse_surfaces = SurfaceCache(COARSE_SURFACE)  # the coarse stage's correspondences
         self.name = f"{method.name}+icp" + ("-plane" if mode == "plane" else "")
 
     def refine(
@@ -81,7 +77,7 @@ class Refined(RegistrationMethod):
         starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
-        near, fine, d = self.coarse.get(model), self.fine.get(model), self.max_distance_mm
+        near, fine, d = self.coarse_surfaces.index(model), self.surfaces.index(model), self.max_distance_mm
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
         aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)

@@ -15,45 +15,12 @@ ranked by the fraction of scene points within 10 mm of the model, 77 %.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 import torch
 
-from posereg._open3d import o3d
-from posereg.bop.types import ObjectModel
-from posereg.methods.icp import model_key
+from posereg.geometry.transforms import rotation_error_deg
+from posereg.methods.icp import SurfaceDistance
 from posereg.models.kabsch import weighted_kabsch
-
-
-class SurfaceDistance:
-    """Nearest model-surface sample of query points (model frame, mm), from a KD-tree built once."""
-
-    def __init__(self, samples: np.ndarray):
-        self.samples = np.asarray(samples, np.float64)  # (S, 3) model frame, mm
-        self._nns = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(self.samples.astype(np.float32)))
-        self._nns.knn_index()
-
-    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points (..., 3) model frame → nearest samples (..., 3) and their distances (...), mm."""
-        q = o3d.core.Tensor(np.ascontiguousarray(points.reshape(-1, 3), np.float32))
-        idx, _ = self._nns.knn_search(q, 1)
-        c = self.samples[idx.numpy()[:, 0]].reshape(points.shape)
-        return c, np.linalg.norm(c - points, axis=-1)
-
-
-class SurfaceDistanceCache:
-    """One :class:`SurfaceDistance` per model; ``samples(model)`` gives its (S, 3) surface points."""
-
-    def __init__(self, samples: Callable[[ObjectModel], np.ndarray]):
-        self._samples = samples
-        self._index: dict[tuple, SurfaceDistance] = {}
-
-    def get(self, model: ObjectModel) -> SurfaceDistance:
-        key = model_key(model)
-        if key not in self._index:
-            self._index[key] = SurfaceDistance(self._samples(model))
-        return self._index[key]
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -84,14 +51,15 @@ def align_batch(
     steps each. A start with fewer than 3 pairs in a stage keeps its pose.
     """
     poses = np.array(starts, np.float64)  # (H, 4, 4)
-    y = torch.from_numpy(np.asarray(points, np.float64))  # (P, 3) camera frame
+    points = np.asarray(points, np.float64)  # (P, 3) camera frame
     H, P = len(poses), len(points)
+    y = torch.from_numpy(points).expand(H, P, 3)
     for dist in distances_mm:
         for _ in range(iterations):
-            q = to_model_frame(np.asarray(points, np.float64), poses)  # (H, P, 3)
+            q = to_model_frame(points, poses)  # (H, P, 3)
             c, d = surface.closest(q)  # (H, P, 3) model frame, (H, P)
             w = torch.from_numpy((d < dist).astype(np.float64))  # (H, P)
-            R, t = weighted_kabsch(torch.from_numpy(c), y.expand(H, P, 3), w)  # camera ≈ R · model + t
+            R, t = weighted_kabsch(torch.from_numpy(c), y, w)  # camera ≈ R · model + t
             ok = (w.sum(1) >= 3).numpy()  # (H,)
             poses[ok, :3, :3] = R.numpy()[ok]
             poses[ok, :3, 3] = t.numpy()[ok]
@@ -103,9 +71,10 @@ def distinct(poses: np.ndarray, diameter: float, deg: float = 5.0, rel: float = 
     kept: list[int] = []
     for i, T in enumerate(poses):
         for j in kept:
-            c = 0.5 * (np.trace(T[:3, :3] @ poses[j, :3, :3].T) - 1.0)
-            near_R = np.degrees(np.arccos(np.clip(c, -1.0, 1.0))) <= deg
-            if near_R and np.linalg.norm(T[:3, 3] - poses[j, :3, 3]) <= rel * diameter:
+            if (
+                rotation_error_deg(T[:3, :3], poses[j, :3, :3]) <= deg
+                and np.linalg.norm(T[:3, 3] - poses[j, :3, 3]) <= rel * diameter
+            ):
                 break
         else:
             kept.append(i)
