@@ -4,6 +4,7 @@ import math
 
 import torch
 
+from posereg.models import sinkhorn
 from posereg.models.sinkhorn import add_bins, log_sinkhorn, log_softmax_matcher
 
 
@@ -74,3 +75,17 @@ def test_inference_path_survives_huge_score_ranges():
         fast = log_sinkhorn(s, alpha=0.01, lam=0.5, iters=50)
     assert torch.isfinite(fast).all()
     assert torch.allclose(fast.exp(), ref.exp(), atol=1e-3, rtol=0)  # a non-converging map: rounding grows
+
+
+def test_inference_chunks_are_independent_pairs(monkeypatch):
+    """Pairs iterated together (one forcing absorptions, one not) = each alone, = split into chunks of one."""
+    torch.manual_seed(2)
+    s = torch.randn(2, 50, 40) * 3.0  # (2, M, N)
+    s[1] *= 150.0  # the second pair needs absorptions, the first does not
+    with torch.inference_mode():
+        together = log_sinkhorn(s, alpha=0.01, lam=0.5, iters=30)  # (2, M+1, N+1)
+        alone = torch.cat([log_sinkhorn(s[b : b + 1], alpha=0.01, lam=0.5, iters=30) for b in range(2)])
+        monkeypatch.setattr(sinkhorn, "CHUNK_ELEMS", 1)
+        split = log_sinkhorn(s, alpha=0.01, lam=0.5, iters=30)
+    assert torch.allclose(together.exp(), alone.exp(), atol=1e-4, rtol=0)
+    assert torch.equal(split, alone)

@@ -15,6 +15,8 @@ from torch import nn
 from posereg.models.config import ModelConfig
 from posereg.models.matchnorm import EPS, match_norm
 
+CHUNK_ELEMS = 1 << 22  # gathered edge terms per inference chunk (16 MB of float32)
+
 
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
     """x: (B, C, N) → indices of the k nearest points of every point, itself included: (B, N, k).
@@ -198,14 +200,20 @@ class DGCNN(nn.Module):
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.use_mn and not self.training and not torch.is_grad_enabled():
-            # inference, per pair: its edge terms (~20 MB at paper size) stay in cache (~30 % faster); one
-            # gather buffer serves every layer, cloud and pair
-            widest = max(conv.nbr.out_channels for conv in self.convs)
-            workspace = source.new_empty(self.k * max(source.shape[1], target.shape[1]) * widest)
-            pairs = [
-                self._layers(source[b : b + 1], target[b : b + 1], workspace) for b in range(len(source))
+            # inference in chunks of about CHUNK_ELEMS gathered edge terms: one pair at a time at paper size
+            # (its ~20 MB stay in cache, ~30 % faster than batched), 24 hypotheses together at the `cpu` size
+            # (2.5× faster than one at a time: there dispatch costs more than arithmetic); one gather buffer
+            # serves every layer, cloud and chunk
+            per_pair = (
+                self.k * max(source.shape[1], target.shape[1]) * max(c.nbr.out_channels for c in self.convs)
+            )
+            n = max(1, CHUNK_ELEMS // per_pair)
+            workspace = source.new_empty(min(n, len(source)) * per_pair)
+            chunks = [
+                self._layers(source[b : b + n], target[b : b + n], workspace)
+                for b in range(0, len(source), n)
             ]
-            return torch.cat([p[0] for p in pairs]), torch.cat([p[1] for p in pairs])
+            return torch.cat([p[0] for p in chunks]), torch.cat([p[1] for p in chunks])
         return self._layers(source, target)
 
     def _layers(

@@ -46,6 +46,7 @@ def log_sinkhorn(scores: torch.Tensor, alpha: float, lam: float, iters: int) -> 
 SCALING_BOUND = 30.0  # |log| of a scaling vector beyond which it is absorbed into the kernel (e^30 ≈ 1e13)
 MAX_ABSORPTIONS = 4  # more, and the map is one the exp domain cannot follow (untrained scores): log domain
 EXP_FLOOR = -80.0  # e^-80 ≈ 2e-35: below it a term cannot change a float32 sum whose largest term is 1
+CHUNK_ELEMS = 1 << 20  # map entries iterated together (4 MB of float32): what stays in cache
 
 
 def _potentials_no_grad(
@@ -59,22 +60,23 @@ def _potentials_no_grad(
     would underflow (what made an exp-domain trainer go NaN, DESIGN.md §3), so the potentials stay in
     the log domain: whenever a scaling vector leaves [e^-30, e^30] (or hits 0 or ∞), that half-step is
     redone exactly by ``logsumexp``, absorbed into u or v, and K rebuilt. Terms lost to float32 underflow
-    are then ≥ 20 orders of magnitude below their sums. A map that keeps needing absorptions (the huge,
+    are then ≥ 20 orders of magnitude below their sums. A chunk that keeps needing absorptions (the huge,
     non-converging scores of untrained weights) finishes in the log domain (:func:`_log_iterations`), so
-    the worst case costs what the log domain does. The pairs run one at a time (one map stays in cache).
+    the worst case costs what the log domain does. Pairs run in chunks of about ``CHUNK_ELEMS`` map entries:
+    one pair at a time at paper size (its 3 MB map stays in cache), 24 hypotheses together at the ``cpu``
+    size (per-pair calls would cost more in dispatch than in arithmetic).
     """
-    if len(Z) > 1:
+    n = max(1, CHUNK_ELEMS // (Z.shape[1] * Z.shape[2]))
+    if len(Z) > n:
         uv = [
-            _potentials_no_grad(*(t[b : b + 1] for t in (Z, log_mu, log_nu, u, v)), iters)
-            for b in range(len(Z))
+            _potentials_no_grad(*(t[b : b + n] for t in (Z, log_mu, log_nu, u, v)), iters)
+            for b in range(0, len(Z), n)
         ]
         return torch.cat([p[0] for p in uv]), torch.cat([p[1] for p in uv])
-    Z, log_mu, log_nu = Z[0], log_mu[0], log_nu[0]  # (M+1, N+1), (M+1,), (N+1,)
-    mu, nu = log_mu.exp(), log_nu.exp()
+    mu, nu = log_mu.exp(), log_nu.exp()  # (B, M+1), (B, N+1)
     lo, hi = math.exp(-SCALING_BOUND), math.exp(SCALING_BOUND)
-    u = log_mu - _lse(Z + v[0][None, :], dim=1)  # (M+1,) first row update, exact
-    v = v[0]  # (N+1,)
-    K = _kernel(Z, u, v)  # (M+1, N+1) kernel with the absorbed potentials
+    u = log_mu - _lse(Z + v[:, None, :], dim=2)  # (B, M+1) first row update, exact
+    K = _kernel(Z, u, v)  # (B, M+1, N+1) kernel with the absorbed potentials
     a, b = torch.ones_like(u), torch.ones_like(v)  # scaling vectors: potentials are u + log a, v + log b
 
     def fine(x: torch.Tensor) -> bool:
@@ -83,31 +85,30 @@ def _potentials_no_grad(
     absorbed = 0
     for it in range(iters):
         if absorbed > MAX_ABSORPTIONS:
-            u, v = _log_iterations(Z[None], log_mu[None], log_nu[None], (v + b.log())[None], iters - it)
-            return u, v
+            return _log_iterations(Z, log_mu, log_nu, v + b.log(), iters - it)
         if it:  # the first row update is done above
-            a = mu / (K @ b)
+            a = mu / (K @ b[..., None])[..., 0]
             if not fine(a):  # redo exactly in the log domain, absorb
                 v, b = v + b.log(), torch.ones_like(b)
-                u, a = log_mu - _lse(Z + v[None, :], dim=1), torch.ones_like(a)
+                u, a = log_mu - _lse(Z + v[:, None, :], dim=2), torch.ones_like(a)
                 K = _kernel(Z, u, v)
                 absorbed += 1
-        b = nu / (K.T @ a)
+        b = nu / (K.transpose(1, 2) @ a[..., None])[..., 0]
         if not fine(b):
             u, a = u + a.log(), torch.ones_like(a)
-            v, b = log_nu - _lse(Z + u[:, None], dim=0), torch.ones_like(b)
+            v, b = log_nu - _lse(Z + u[:, :, None], dim=1), torch.ones_like(b)
             K = _kernel(Z, u, v)
             absorbed += 1
-    return (u + a.log())[None], (v + b.log())[None]
+    return u + a.log(), v + b.log()
 
 
 def _kernel(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
-    """exp(Z + u + v): (M+1, N+1), (M+1,), (N+1,) → (M+1, N+1), with what would underflow set to exactly 0.
+    """exp(Z + u + v): (B, M+1, N+1), (B, M+1), (B, N+1) → (B, M+1, N+1), what would underflow set to 0.
 
     Arguments are clamped first because ``exp`` of values below float32 underflow takes a ~40× slower path on
     this CPU; the clamped entries (≤ e^-87) are then zeroed, so the kernel carries no spurious mass.
     """
-    K = (Z + u[:, None] + v[None, :]).clamp_min_(-87.0).exp_()
+    K = (Z + u[:, :, None] + v[:, None, :]).clamp_min_(-87.0).exp_()
     return torch.nn.functional.threshold_(K, _TINY, 0.0)
 
 
@@ -123,22 +124,22 @@ def _lse(x: torch.Tensor, dim: int) -> torch.Tensor:
 def _log_iterations(
     Z: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor, v: torch.Tensor, iters: int
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Log-domain iterations without autograd for one pair: Z (1, M+1, N+1), start v (1, N+1) → u, v.
+    """Log-domain iterations without autograd: Z (B, M+1, N+1), start v (B, N+1) → u, v.
 
     ``torch.logsumexp`` is slow here for two reasons, both avoided without changing the result: ``exp``
     of arguments below float32 underflow (≈ −87) takes a ~40× slower path on this CPU, so the shifted values
     are clamped at ``EXP_FLOOR`` first (those terms are ≥ 35 orders of magnitude below the sum); and each of
-    its steps allocates a fresh (1, M+1, N+1) tensor, so one buffer is reused in place.
+    its steps allocates a fresh (B, M+1, N+1) tensor, so one buffer is reused in place.
     """
-    buf = torch.empty_like(Z)  # (1, M+1, N+1)
+    buf = torch.empty_like(Z)  # (B, M+1, N+1)
     u = log_mu
     for _ in range(iters):
         torch.add(Z, v[:, None, :], out=buf)
-        m = buf.amax(dim=2, keepdim=True)  # (1, M+1, 1)
-        u = log_mu - buf.sub_(m).clamp_min_(EXP_FLOOR).exp_().sum(dim=2).log_().add_(m[..., 0])  # (1, M+1)
+        m = buf.amax(dim=2, keepdim=True)  # (B, M+1, 1)
+        u = log_mu - buf.sub_(m).clamp_min_(EXP_FLOOR).exp_().sum(dim=2).log_().add_(m[..., 0])  # (B, M+1)
         torch.add(Z, u[:, :, None], out=buf)
-        m = buf.amax(dim=1, keepdim=True)  # (1, 1, N+1)
-        v = log_nu - buf.sub_(m).clamp_min_(EXP_FLOOR).exp_().sum(dim=1).log_().add_(m[:, 0])  # (1, N+1)
+        m = buf.amax(dim=1, keepdim=True)  # (B, 1, N+1)
+        v = log_nu - buf.sub_(m).clamp_min_(EXP_FLOOR).exp_().sum(dim=1).log_().add_(m[:, 0])  # (B, N+1)
     return u, v
 
 
