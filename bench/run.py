@@ -56,7 +56,7 @@ class Mode:
     test_images: int  # synthetic test split: 1 scene of this many images
     iterations: int | None  # training steps of the other networks (None: the preset's)
     ycbv_images: int | None  # real YCB-V frames used (None: all 60)
-    ppf_images: int  # images of each real set in the PPF subset
+    ppf_images: int  # images of each real set in the PPF subset (evenly spaced)
     main_iterations: int | None  # training steps of the main pair, DCP-MN and DCP-BN (None: the preset's)
     preset: str = "cpu"
 
@@ -66,7 +66,8 @@ MODES = {
     "quick": Mode("quick", 4, 20, 8, 200, 8, 1, main_iterations=200),
     # DCP-MN and its no-MN twin train the cpu preset's whole 7000 steps (~34 min side by side, one core
     # each); the other networks 1500 (~8 min each): all five at 7000 would take ~2 h here
-    "full": Mode("full", 8, 40, 16, 1500, None, 3, main_iterations=None),
+    # PPF (~1 s per YCB-V instance) on 12 of the 60 YCB-V frames (~50 instances) and LM-O's one frame
+    "full": Mode("full", 8, 40, 16, 1500, None, 12, main_iterations=None),
 }
 
 
@@ -267,18 +268,25 @@ def _image_keys(ds: BopDataset, split: str, all_instances: bool) -> list[tuple[i
     return sorted({(t.scene_id, t.im_id) for t in targets})
 
 
+def _spaced(keys: list[tuple[int, int]], n: int) -> set[tuple[int, int]]:
+    """n evenly spaced keys (all when there are no more): a subset that spans every scene."""
+    return set(keys[:: max(1, len(keys) // n)][:n])
+
+
 def test_sets(work: Path, synth: Path, mode: Mode) -> list[TestSet]:
     sets = []
     if LMO.is_dir():
         ds = BopDataset(LMO, "lmo")
         keys = _image_keys(ds, "test", False)
-        sets.append(TestSet("LM-O (real, 1 frame)", ds, "test", False, None, set(keys[: mode.ppf_images])))
+        sets.append(TestSet("LM-O (real, 1 frame)", ds, "test", False, None, _spaced(keys, mode.ppf_images)))
     if YCBV.is_dir():
         ds = BopDataset(YCBV, "ycbv")
         keys = _image_keys(ds, "train_real", True)
         step = max(1, len(keys) // mode.ycbv_images) if mode.ycbv_images else 1
         used = keys[::step][: mode.ycbv_images] if mode.ycbv_images else keys
-        sets.append(TestSet("YCB-V (real)", ds, "train_real", True, set(used), set(used[: mode.ppf_images])))
+        sets.append(
+            TestSet("YCB-V (real)", ds, "train_real", True, set(used), _spaced(used, mode.ppf_images))
+        )
     ds = BopDataset(synth, "synth")
     sets.append(TestSet("Synthetic (held-out test split)", ds, "test", False, None, set()))
     return sets
@@ -577,7 +585,7 @@ def write_report(
         parts += [f"## {name} — {n} targets", "", table(rows), ""]
     if subset:
         parts += [
-            f"## PPF subset — first {mode.ppf_images} image(s) of each real set",
+            f"## PPF subset — {mode.ppf_images} evenly spaced image(s) of each real set (LM-O: its one)",
             "",
             table(subset),
             "",

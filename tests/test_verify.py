@@ -9,7 +9,7 @@ from posereg.bop.types import ObjectModel
 from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
-from posereg.methods.icp import SurfaceDistance, surface_cloud
+from posereg.methods.icp import SurfaceDistance, SurfaceGrid, surface_cloud
 from posereg.methods.verify import align_batch, distinct, surface_fitness, to_model_frame
 from posereg.synth.objects import make_object
 
@@ -53,7 +53,27 @@ def test_surface_distance_and_fitness_match_hand_values(square):
     assert d_up[0, 0] == pytest.approx(0.0, abs=1e-4)
 
 
-def test_align_batch_recovers_the_pose_from_every_nearby_start():
+def test_surface_grid_is_the_exact_distance_up_to_a_cell(square):
+    """The lookup's distance is the exact one to some sample: never below the nearest, at most a cell
+    diagonal above it; beyond the margin there is no correspondence."""
+    grid, exact = SurfaceGrid(square, margin_mm=40.0), SurfaceDistance(square)
+    assert np.prod(grid.shape) <= (1 << 18) * 1.05 and grid.cell == pytest.approx(2.15, abs=0.01)
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-30, -30, -35], [130, 130, 35], size=(2000, 3))  # (2000, 3) inside the grid
+    c, d = grid.closest(pts)
+    _, d_exact = exact.closest(pts)
+    np.testing.assert_allclose(d, np.linalg.norm(c - pts, axis=1), atol=1e-9)
+    assert (d >= d_exact - 1e-4).all() and (d <= d_exact + grid.cell * np.sqrt(3) + 1e-4).all()
+    assert np.median(d - d_exact) < 0.2 * grid.cell
+    _, d_hand = grid.closest(np.array([[50, 50, 3.0], [130, 50, 0.0], [50, 50, 45.0], [200, 50, 0.0]]))
+    assert d_hand[0] == pytest.approx(3.0, abs=grid.cell) and d_hand[1] == pytest.approx(30.0, abs=grid.cell)
+    assert np.isinf(d_hand[2:]).all()  # 45 mm above (margin + more than a cell), 100 mm beyond: outside
+
+
+@pytest.mark.parametrize(("lookup", "deg", "mm"), [("kd-tree", 2.0, 3.0), ("grid", 3.0, 4.0)])
+def test_align_batch_recovers_the_pose_from_every_nearby_start(lookup, deg, mm):
+    """From 15° and 10–16 mm off to within deg and mm; the grid's correspondences are the samples nearest
+    the cells' centres (cells ≈ 4.5 mm here), hence its looser bound (the fine ICP stage follows it)."""
     model_mesh = make_object("drill", 200.0, np.random.default_rng(1))
     V, F = np.asarray(model_mesh.vertices), np.asarray(model_mesh.faces)
     model = ObjectModel(1, V, F, diameter_of(V))
@@ -66,11 +86,12 @@ def test_align_batch_recovers_the_pose_from_every_nearby_start():
             for ax, off in [([1, 0, 0], [10, 0, 0]), ([0, 1, 0], [0, -10, 5]), ([0.3, 0.2, 1], [0, 0, -15])]
         ]
     )  # (3, 4, 4), 15° and 10–16 mm off
-    surface = SurfaceDistance(np.asarray(surface_cloud(model, 200.0 / 40, 5000, 0).points))  # 5 mm spacing
+    samples = np.asarray(surface_cloud(model, 200.0 / 40, 5000, 0).points)  # 5 mm spacing
+    surface = SurfaceDistance(samples) if lookup == "kd-tree" else SurfaceGrid(samples, margin_mm=80.0)
     out = align_batch(surface, Y[:128], starts, (80.0, 40.0, 20.0), 8)
     for T in out:
-        assert rotation_error_deg(T[:3, :3], R) < 2.0
-        assert np.linalg.norm(T[:3, 3] - t) < 3.0
+        assert rotation_error_deg(T[:3, :3], R) < deg
+        assert np.linalg.norm(T[:3, 3] - t) < mm
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
     # a start with no scene point within the distance keeps its pose
     far = pose(np.eye(3), [5000.0, 0.0, 0.0])[None]

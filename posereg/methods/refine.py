@@ -4,8 +4,8 @@
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
    (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
-   point-to-point ICP of 128 scene points to a coarse surface sample at 4×, 2× and 1× ``max_distance_mm``
-   (8 steps each).
+   point-to-point ICP of 128 scene points to a coarse surface sample (looked up in a voxel grid,
+   :class:`~posereg.methods.icp.SurfaceGrid`) at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
 2. **Rank**: by the fraction of scene points within ``max_distance_mm``/2 of the model surface (then their
    mean truncated distance); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
 3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) from
@@ -16,8 +16,9 @@ Batched methods stay batched: the inner :meth:`register_batch` runs first, refin
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
 methods. Why this design: on a `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses)
 one Open3D ICP at 20 mm from the network's pick put 46 % under 10°, the same from its top 3 54 %, and the
-scheme above 77 % at ≈ 0.15 s per instance (docs/EXPERIMENTS.md); the right pose is often not the
-network's first pick but is within a wider ICP basin of one of its hypotheses.
+scheme above 76 % at ≈ 56 ms per instance (docs/EXPERIMENTS.md); the right pose is often not the
+network's first pick but is within a wider ICP basin of one of its hypotheses. Refining the best 2 rather
+than 3 lost nothing there (76.3 vs 76.1 %), 1 lost 2.6 points.
 """
 
 from __future__ import annotations
@@ -51,7 +52,7 @@ class Refined(RegistrationMethod):
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
         candidates: int = 24,
-        keep: int = 3,
+        keep: int = 2,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
@@ -77,7 +78,8 @@ class Refined(RegistrationMethod):
         starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
-        near, fine, d = self.coarse_surfaces.index(model), self.surfaces.index(model), self.max_distance_mm
+        d = self.max_distance_mm
+        near, fine = self.coarse_surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
         aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)

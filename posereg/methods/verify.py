@@ -3,14 +3,14 @@
 A learned method returns one pose per rotation hypothesis; the right one is often not its first pick but
 lies within ICP's reach. Running Open3D ICP from all of them is slow because every ``registration_icp``
 call rebuilds a KD-tree of the model surface (≈ 3.5 ms for 13k points, more than an iteration costs).
-Here the surface samples go into an Open3D ``NearestNeighborSearch`` index once per object, so all H starts
-are aligned together: one nearest-neighbour query of H·P points per iteration and a batched Kabsch. (A
-``RaycastingScene`` of the mesh answers exact closest-point queries, but 4–5× slower on YCB-V's 15.7k-face
-meshes: 12–17 ms per 3072 queries.)
+Here all H starts are aligned together: one nearest-surface lookup of H·P points per iteration and a
+batched Kabsch. The lookup is a voxel table built once per object (:class:`~posereg.methods.icp.SurfaceGrid`,
+~0.2 ms per 3072 queries; an Open3D ``NearestNeighborSearch`` index takes ~1.7 ms, a ``RaycastingScene`` of
+YCB-V's 15.7k-face meshes 12–17 ms), the ranking uses the exact index of the dense surface.
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
 ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
-ranked by the fraction of scene points within 10 mm of the model, 77 %.
+ranked by the fraction of scene points within 10 mm of the model, 76–77 %.
 """
 
 from __future__ import annotations
@@ -19,14 +19,14 @@ import numpy as np
 import torch
 
 from posereg.geometry.transforms import rotation_error_deg
-from posereg.methods.icp import SurfaceDistance
+from posereg.methods.icp import SurfaceDistance, SurfaceGrid
 from posereg.models.kabsch import weighted_kabsch
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
     """Camera-frame points (P, 3) seen from model→camera poses (H, 4, 4) → (H, P, 3) model frame."""
     R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
-    return np.einsum("hpj,hjk->hpk", points[None] - t[:, None], R)  # (p − t) R = Rᵀ(p − t)
+    return (points[None] - t[:, None]) @ R  # (H, P, 3): (p − t) R = Rᵀ(p − t)
 
 
 def surface_fitness(
@@ -39,7 +39,7 @@ def surface_fitness(
 
 
 def align_batch(
-    surface: SurfaceDistance,
+    surface: SurfaceDistance | SurfaceGrid,
     points: np.ndarray,
     starts: np.ndarray,
     distances_mm: tuple[float, ...],
