@@ -24,7 +24,7 @@ ICPCandidates = Annotated[
     typer.Option(
         "--icp-candidates",
         help="With --icp: align the method's K best-ranked poses (learned: rotation hypotheses, PPF: pose "
-        "clusters) coarsely, refine the best 2 with ICP, keep the best fit.",
+        "clusters) coarsely, refine the best 3 with ICP, keep the closest fit.",
     ),
 ]
 Hypotheses = Annotated[

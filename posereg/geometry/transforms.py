@@ -8,19 +8,26 @@ import numpy as np
 def kabsch(
     src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Least-squares (R, t) with dst ≈ R @ src + t; reflection-safe. src, dst: (N, 3); weights: (N,)."""
+    """Least-squares (R, t) with dst ≈ R @ src + t; reflection-safe; batched over leading dimensions.
+
+    src, dst: (..., N, 3); weights: (..., N) → R (..., 3, 3), t (..., 3). (The differentiable torch form for
+    the networks is posereg.models.kabsch.)
+    """
     src = np.asarray(src, dtype=np.float64)
     dst = np.asarray(dst, dtype=np.float64)
-    w = np.ones(len(src)) if weights is None else np.asarray(weights, dtype=np.float64)
-    w = w / max(w.sum(), 1e-12)
-    mu_s = (w[:, None] * src).sum(0)
-    mu_d = (w[:, None] * dst).sum(0)
-    H = (src - mu_s).T @ (w[:, None] * (dst - mu_d))  # (3, 3)
+    w = np.ones(src.shape[:-1]) if weights is None else np.asarray(weights, dtype=np.float64)
+    w = w / np.maximum(w.sum(-1, keepdims=True), 1e-12)  # (..., N)
+    mu_s = (w[..., None] * src).sum(-2)  # (..., 3)
+    mu_d = (w[..., None] * dst).sum(-2)  # (..., 3)
+    H = np.swapaxes(src - mu_s[..., None, :], -1, -2) @ (
+        w[..., None] * (dst - mu_d[..., None, :])
+    )  # (..., 3, 3)
     U, _, Vt = np.linalg.svd(H)
-    d = np.sign(np.linalg.det(Vt.T @ U.T))
-    D = np.diag([1.0, 1.0, d if d != 0 else 1.0])
-    R = Vt.T @ D @ U.T
-    return R, mu_d - R @ mu_s
+    V, Ut = np.swapaxes(Vt, -1, -2), np.swapaxes(U, -1, -2)
+    d = np.sign(np.linalg.det(V @ Ut))  # (...,) −1 where the best orthogonal fit is a reflection
+    V[..., :, 2] *= np.where(d == 0, 1.0, d)[..., None]  # V · diag(1, 1, d)
+    R = V @ Ut  # (..., 3, 3)
+    return R, mu_d - (R @ mu_s[..., None])[..., 0]
 
 
 def rotation_error_deg(R_est: np.ndarray, R_gt: np.ndarray) -> float:

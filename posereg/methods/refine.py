@@ -6,19 +6,21 @@
    (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
    point-to-point ICP of 128 scene points to a coarse surface sample (looked up in a voxel grid,
    :class:`~posereg.methods.icp.SurfaceGrid`) at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
-2. **Rank**: by the fraction of scene points within ``max_distance_mm``/2 of the model surface (then their
-   mean truncated distance); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
-3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) from
-   the best ``keep``, at ``max_distance_mm`` then half of it, on all scene points; the best by the same
-   ranking is the pose.
+2. **Rank**: by the mean distance of the scene points to the model surface, each truncated at
+   ``max_distance_mm``/2 (lower is better); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
+3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) on all
+   scene points from the best ``keep`` at ``max_distance_mm``; the best of them by the same ranking gets a
+   last ICP at half that distance and is the pose.
 
 Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
 methods. Why this design: on a `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses)
 one Open3D ICP at 20 mm from the network's pick put 46 % under 10°, the same from its top 3 54 %, and the
-scheme above 76 % at ≈ 56 ms per instance (docs/EXPERIMENTS.md); the right pose is often not the
-network's first pick but is within a wider ICP basin of one of its hypotheses. Refining the best 2 rather
-than 3 lost nothing there (76.3 vs 76.1 %), 1 lost 2.6 points.
+scheme above 79 % at ≈ 52 ms per instance (docs/EXPERIMENTS.md); the right pose is often not the
+network's first pick but is within a wider ICP basin of one of its hypotheses. The truncated mean
+distance ranks better than the fraction of points within the threshold, which saturates: on YCB-V boxes and
+cans a flipped pose explains every visible point within 10 mm, only less closely (78.8 vs 76.1 % on the
+synthetic split, best 3 refined).
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
 COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
-FINE_SCALES = (1.0, 0.5)  # Open3D ICP stages' distances, × max_distance_mm
+FINE_SCALES = (1.0, 0.5)  # Open3D ICP distances × max_distance_mm: of every pick, then of the best pick
 COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
 
 
@@ -52,7 +54,7 @@ class Refined(RegistrationMethod):
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
         candidates: int = 24,
-        keep: int = 2,
+        keep: int = 3,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
@@ -83,20 +85,18 @@ class Refined(RegistrationMethod):
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
         aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
-        inliers, spread = surface_fitness(fine, points, aligned, d / 2)  # (H,), (H,)
-        order = np.lexsort((spread, -inliers))  # stable: ties keep the better-ranked start
+        _, spread = surface_fitness(fine, points, aligned, d / 2)  # (H,)
+        order = np.argsort(spread, kind="stable")  # ties keep the better-ranked start
         picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         surface, best = self.surfaces.get(model), None
+        d_pick, d_final = (s * d for s in FINE_SCALES)
         for i in picks:
-            T_i, _ = run_icp(
-                scene, surface, aligned[i], tuple(s * d for s in FINE_SCALES), self.mode, self.max_iterations
-            )
-            f, s = surface_fitness(fine, points, T_i[None], d / 2)
-            key = (float(f[0]), -float(s[0]))
-            if best is None or key > best[0]:  # ties keep the earlier (better-ranked) pick
-                best = (key, T_i)
+            T_i, _ = run_icp(scene, surface, aligned[i], (d_pick,), self.mode, self.max_iterations)
+            s = float(surface_fitness(fine, points, T_i[None], d / 2)[1][0])
+            if best is None or s < best[0]:  # ties keep the earlier (better-ranked) pick
+                best = (s, T_i)
         assert best is not None
-        T = best[1]
+        T, _ = run_icp(scene, surface, best[1], (d_final,), self.mode, self.max_iterations)
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         dt = time.perf_counter() - t0
         return RegistrationResult(

@@ -10,17 +10,16 @@ YCB-V's 15.7k-face meshes 12–17 ms), the ranking uses the exact index of the d
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
 ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
-ranked by the fraction of scene points within 10 mm of the model, 76–77 %.
+ranked by the fraction of scene points within 10 mm of the model, 76–77 %; ranked by their mean distance
+truncated at 10 mm, 79 % (methods/refine.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from posereg.geometry.transforms import rotation_error_deg
+from posereg.geometry.transforms import kabsch
 from posereg.methods.icp import SurfaceDistance, SurfaceGrid
-from posereg.models.kabsch import weighted_kabsch
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -52,30 +51,27 @@ def align_batch(
     """
     poses = np.array(starts, np.float64)  # (H, 4, 4)
     points = np.asarray(points, np.float64)  # (P, 3) camera frame
-    H, P = len(poses), len(points)
-    y = torch.from_numpy(points).expand(H, P, 3)
+    y = np.broadcast_to(points, (len(poses), *points.shape))  # (H, P, 3)
     for dist in distances_mm:
         for _ in range(iterations):
-            q = to_model_frame(points, poses)  # (H, P, 3)
-            c, d = surface.closest(q)  # (H, P, 3) model frame, (H, P)
-            w = torch.from_numpy((d < dist).astype(np.float64))  # (H, P)
-            R, t = weighted_kabsch(torch.from_numpy(c), y, w)  # camera ≈ R · model + t
-            ok = (w.sum(1) >= 3).numpy()  # (H,)
-            poses[ok, :3, :3] = R.numpy()[ok]
-            poses[ok, :3, 3] = t.numpy()[ok]
+            c, d = surface.closest(to_model_frame(points, poses))  # (H, P, 3) model frame, (H, P)
+            w = (d < dist).astype(np.float64)  # (H, P)
+            R, t = kabsch(c, y, w)  # camera ≈ R · model + t
+            ok = w.sum(1) >= 3  # (H,)
+            poses[ok, :3, :3] = R[ok]
+            poses[ok, :3, 3] = t[ok]
     return poses
 
 
 def distinct(poses: np.ndarray, diameter: float, deg: float = 5.0, rel: float = 0.05) -> list[int]:
     """Indices of poses (H, 4, 4), in order, dropping any within ``deg`` and rel·diameter of a kept one."""
+    R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
+    cos = (np.einsum("iab,jab->ij", R, R) - 1.0) / 2.0  # (H, H) cos of the angle between R_i and R_j
+    near = (cos >= np.cos(np.radians(deg))) & (
+        np.linalg.norm(t[:, None] - t[None], axis=-1) <= rel * diameter
+    )  # (H, H)
     kept: list[int] = []
-    for i, T in enumerate(poses):
-        for j in kept:
-            if (
-                rotation_error_deg(T[:3, :3], poses[j, :3, :3]) <= deg
-                and np.linalg.norm(T[:3, 3] - poses[j, :3, 3]) <= rel * diameter
-            ):
-                break
-        else:
+    for i in range(len(poses)):
+        if not near[i, kept].any():
             kept.append(i)
     return kept
