@@ -6,7 +6,7 @@
    (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
    point-to-point ICP of 128 scene points to a coarse surface sample (looked up in a voxel grid,
    :class:`~posereg.methods.icp.SurfaceGrid`) at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
-2. **Rank**: by the mean distance of the scene points to the model surface, each truncated at
+2. **Rank**: by the mean distance of 256 scene points to the model surface, each truncated at
    ``max_distance_mm``/2 (lower is better); near-duplicate poses (< 5°, < 5 % of the diameter) count once.
 3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) on all
    scene points from the best ``keep`` at ``max_distance_mm``; the best of them by the same ranking gets a
@@ -38,6 +38,7 @@ from posereg.methods.verify import align_batch, distinct, surface_fitness
 ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
+RANK_POINTS = 256  # scene points that rank the coarse poses (the picks' final ranking uses all of them)
 COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
 FINE_SCALES = (1.0, 0.5)  # Open3D ICP distances × max_distance_mm: of every pick, then of the best pick
 COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
@@ -83,9 +84,10 @@ class Refined(RegistrationMethod):
         d = self.max_distance_mm
         near, fine = self.coarse_surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
-        sub = points[rng.permutation(len(points))[:COARSE_POINTS]]  # (≤128, 3)
+        perm = rng.permutation(len(points))
+        sub = points[perm[:COARSE_POINTS]]  # (≤128, 3)
         aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
-        _, spread = surface_fitness(fine, points, aligned, d / 2)  # (H,)
+        _, spread = surface_fitness(fine, points[perm[:RANK_POINTS]], aligned, d / 2)  # (H,)
         order = np.argsort(spread, kind="stable")  # ties keep the better-ranked start
         picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         surface, best = self.surfaces.get(model), None
