@@ -34,6 +34,24 @@ def test_kabsch_weights_ignore_outliers():
     np.testing.assert_allclose(t_est, t, atol=1e-9)
 
 
+def test_kabsch_batched_equals_one_at_a_time():
+    """(H, N, 3) with per-item weights = H separate calls; a reflecting item does not affect the others."""
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(3, 60, 3)) * 40  # (3, 60, 3)
+    poses = [(tf.random_rotation(rng), rng.uniform(-100, 100, 3)) for _ in range(3)]
+    dst = np.stack([tf.transform(src[h], *poses[h]) for h in range(3)])
+    dst[2] = src[2] @ np.diag([1.0, 1.0, -1.0])  # item 2: the best orthogonal fit is a reflection
+    w = (rng.random((3, 60)) > 0.3).astype(float)  # (3, 60)
+    R, t = tf.kabsch(src, dst, w)  # (3, 3, 3), (3, 3)
+    for h in range(3):
+        R_h, t_h = tf.kabsch(src[h], dst[h], w[h])
+        np.testing.assert_allclose(R[h], R_h, atol=1e-12)
+        np.testing.assert_allclose(t[h], t_h, atol=1e-9)
+        assert _is_rotation(R[h])
+    for h in range(2):
+        np.testing.assert_allclose(R[h], poses[h][0], atol=1e-9)
+
+
 def test_kabsch_never_returns_a_reflection():
     rng = np.random.default_rng(2)
     src = rng.normal(size=(50, 3))
