@@ -38,8 +38,8 @@ from posereg.methods.verify import align_batch, distinct, surface_fitness
 ICP_MODES = ("point", "plane")
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
-RANK_POINTS = 256  # scene points that rank the coarse poses (the picks' final ranking uses all of them)
 COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
+RANK_POINTS = 256  # scene points that rank the coarse poses (the picks' final ranking uses all of them)
 FINE_SCALES = (1.0, 0.5)  # Open3D ICP distances × max_distance_mm: of every pick, then of the best pick
 COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
 
