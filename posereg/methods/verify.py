@@ -5,7 +5,7 @@ lies within ICP's reach. Running Open3D ICP from all of them is slow because eve
 call rebuilds a KD-tree of the model surface (≈ 3.5 ms for 13k points, more than an iteration costs).
 Here all H starts are aligned together: one nearest-surface lookup of H·P points per iteration and a
 batched Kabsch. The lookup is a voxel table built once per object (:class:`~posereg.methods.icp.SurfaceGrid`,
-~0.2 ms per 3072 queries; an Open3D ``NearestNeighborSearch`` index takes ~1.7 ms, a ``RaycastingScene`` of
+~0.4 ms per 3072 queries; an Open3D ``NearestNeighborSearch`` index takes ~1.7 ms, a ``RaycastingScene`` of
 YCB-V's 15.7k-face meshes 12–17 ms), the ranking uses the exact index of the dense surface.
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
