@@ -26,6 +26,7 @@ from rich.table import Table
 
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
+from posereg.methods.refine import CANDIDATES
 
 
 def _reason_kind(reason: str) -> str:
@@ -56,7 +57,7 @@ def bop_export(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_mode: mo.ICPMode = "point",
-    icp_candidates: mo.ICPCandidates = 24,
+    icp_candidates: mo.ICPCandidates = CANDIDATES,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",

@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from posereg.methods.base import RegistrationMethod
+from posereg.methods.refine import KEEP
 
 Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
 Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
@@ -24,7 +25,7 @@ ICPCandidates = Annotated[
     typer.Option(
         "--icp-candidates",
         help="With --icp: align the method's K best-ranked poses (learned: rotation hypotheses, PPF: pose "
-        "clusters) coarsely, refine the best 3 with ICP, keep the closest fit.",
+        f"clusters) coarsely, refine the best {KEEP} with ICP, keep the closest fit.",
     ),
 ]
 Hypotheses = Annotated[

@@ -36,6 +36,8 @@ from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_clou
 from posereg.methods.verify import align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
+CANDIDATES = 24  # default poses verified: every rotation hypothesis of a learned method
+KEEP = 3  # default coarse poses refined with Open3D ICP
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
 COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
@@ -54,8 +56,8 @@ class Refined(RegistrationMethod):
         max_distance_mm: float = 20.0,
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
-        candidates: int = 24,
-        keep: int = 3,
+        candidates: int = CANDIDATES,
+        keep: int = KEEP,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")

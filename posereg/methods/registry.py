@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posereg.errors import PoseregError, input_error
 from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import ICP_MODES, Refined
+from posereg.methods.refine import CANDIDATES, ICP_MODES, Refined
 
 CLASSICAL = ("icp", "fgr", "ransac", "ppf")
 LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
@@ -61,7 +61,7 @@ def make_method(
     icp: str | None = None,
     device: str = "auto",
     seed: int = 0,
-    icp_candidates: int = 24,
+    icp_candidates: int = CANDIDATES,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally ICP-refined.

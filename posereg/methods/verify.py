@@ -32,7 +32,7 @@ def surface_fitness(
     surface: SurfaceDistance, points: np.ndarray, poses: np.ndarray, tau_mm: float
 ) -> tuple[np.ndarray, np.ndarray]:
     """Per pose: the fraction of points (P, 3) within tau of the surface (H,) and their mean distance
-    truncated at tau (H,), the tie-breaker (lower is better)."""
+    truncated at tau (H,), what candidates are ranked by (lower is better)."""
     _, d = surface.closest(to_model_frame(points, poses))  # (H, P)
     return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
 
