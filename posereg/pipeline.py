@@ -25,7 +25,7 @@ from posereg.bop.results import read_results, write_results
 from posereg.bop.types import Estimate, ObjectModel, Target
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, target_cloud
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 
 
 def estimate_pose(
@@ -51,7 +51,7 @@ def estimate_pose(
     t0 = time.perf_counter()
     target = target_cloud(depth_mm, mask, K, model.size, rng, params, where=where)  # (N, 3) mm
     cloud_s = time.perf_counter() - t0
-    res = method.register(model, target, init)
+    res = method.register(model, target, init, View(depth_mm, mask, K))
     _check_finite(res, where)
     res.timings = {"cloud": cloud_s, **res.timings}
     return res
@@ -113,7 +113,8 @@ class _Prepared:
 
     scene_id: int
     im_id: int
-    items: list[tuple[Instance, np.ndarray, float]]  # (instance, target (N, 3) mm, cloud seconds)
+    # (instance, target (N, 3) mm, cloud seconds, the view it was cut from)
+    items: list[tuple[Instance, np.ndarray, float, View]]
     failures: list[Failure]
     n_targets: int
 
@@ -180,27 +181,31 @@ def _prepare_image(
                 y = target_cloud(
                     depth, mask, cam.K, model.size, instance_seed(seed, inst), params, where=str(inst)
                 )
-                prep.items.append((inst, y, time.perf_counter() - t0))
+                prep.items.append((inst, y, time.perf_counter() - t0, View(depth, mask, cam.K)))
             except PoseregError as e:
                 prep.failures.append(Failure(sid, im, t.obj_id, gi, str(e)))
     return prep
 
 
 def _register(
-    method: RegistrationMethod, models: list[ObjectModel], clouds: list[np.ndarray], names: list[str]
+    method: RegistrationMethod,
+    models: list[ObjectModel],
+    clouds: list[np.ndarray],
+    views: list[View],
+    names: list[str],
 ) -> list[RegistrationResult | PoseregError]:
     """One batched call; if it fails on bad input, retry one by one so only the bad instance fails."""
     try:
         t0 = time.perf_counter()
-        out: list = method.register_batch(models, clouds)
+        out: list = method.register_batch(models, clouds, None, views)
         share = (time.perf_counter() - t0) / max(len(models), 1)
         for r in out:
             r.timings = r.timings or {"register": share}
     except PoseregError:
         out = []
-        for m, y, n in zip(models, clouds, names, strict=True):
+        for m, y, v, n in zip(models, clouds, views, names, strict=True):
             try:
-                out.append(method.register(m, y))
+                out.append(method.register(m, y, None, v))
             except PoseregError as e:
                 out.append(PoseregError(f"{n}: {e}"))
     for i, (r, n) in enumerate(zip(out, names, strict=True)):
@@ -287,9 +292,10 @@ def export_dataset(
             items = [it for p in chunk for it in p.items]
             results = _register(
                 method,
-                [model(i.obj_id) for i, _, _ in items],
-                [y for _, y, _ in items],
-                [str(i) for i, _, _ in items],
+                [model(i.obj_id) for i, *_ in items],
+                [y for _, y, *_ in items],
+                [v for *_, v in items],
+                [str(i) for i, *_ in items],
             )
             by_inst = {it[0]: (it, r) for it, r in zip(items, results, strict=True)}
             new_rows: list[Estimate] = []
@@ -298,7 +304,7 @@ def export_dataset(
                 report.n_instances += len(p.items) + sum(f.gt_index >= 0 for f in p.failures)
                 report.failures += p.failures
                 rows, image_s = [], 0.0
-                for inst, _, cloud_s in p.items:
+                for inst, _, cloud_s, _ in p.items:
                     _, r = by_inst[inst]
                     if isinstance(r, PoseregError):
                         report.failures.append(

@@ -139,7 +139,7 @@ class FixedPose(RegistrationMethod):
     def __init__(self, T: np.ndarray):
         self.T = T
 
-    def register(self, model, target, init=None):
+    def register(self, model, target, init=None, view=None):
         return RegistrationResult(R=self.T[:3, :3], t=self.T[:3, 3], score=0.1, timings={"network": 0.5})
 
 
@@ -168,7 +168,7 @@ def test_refine_verifies_ranked_candidates(drill):
     near = perturbed(R, T_GT, 6.0, 10.0)
 
     class Ranked(FixedPose):
-        def register(self, model, target, init=None):
+        def register(self, model, target, init=None, view=None):
             res = super().register(model, target, init)
             res.candidates = np.stack([flip, near])  # (2, 4, 4) best first, the pose itself first
             return res
@@ -189,7 +189,7 @@ def test_refine_keeps_batches_batched(drill):
     calls = []
 
     class Batched(FixedPose):
-        def register_batch(self, models, targets, inits=None):
+        def register_batch(self, models, targets, inits=None, views=None):
             calls.append(len(models))
             return super().register_batch(models, targets, inits)
 

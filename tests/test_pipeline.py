@@ -103,16 +103,16 @@ class CentroidPose(RegistrationMethod):
         self.interrupt_after = interrupt_after
         self.calls: list[int] = []
 
-    def register(self, model, target, init=None):
+    def register(self, model, target, init=None, view=None):
         return RegistrationResult(
             R=np.eye(3), t=target.mean(0), score=0.5, timings={"network": self.network_s}
         )
 
-    def register_batch(self, models, targets, inits=None):
+    def register_batch(self, models, targets, inits=None, views=None):
         if self.interrupt_after is not None and len(self.calls) >= self.interrupt_after:
             raise KeyboardInterrupt
         self.calls.append(len(models))
-        return super().register_batch(models, targets, inits)
+        return super().register_batch(models, targets, inits, views)
 
 
 def validate_csv(path: Path, ds: BopDataset) -> list:

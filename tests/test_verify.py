@@ -1,16 +1,19 @@
-"""Candidate verification (posereg.methods.verify): surface distances, batched ICP, dedup."""
+"""Candidate verification (posereg.methods.verify): surface distances, batched ICP, dedup, silhouette."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import trimesh
 
 from posereg.bop.types import ObjectModel
 from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
-from posereg.methods.icp import SurfaceDistance, SurfaceGrid, surface_cloud
-from posereg.methods.verify import align_batch, distinct, surface_fitness, to_model_frame
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceGrid, sample_surface, surface_cloud
+from posereg.methods.refine import Refined
+from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness, to_model_frame
 from posereg.synth.objects import make_object
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -105,3 +108,52 @@ def test_distinct_drops_near_duplicates_in_order():
     turned = pose(axis_angle([0, 0, 1], np.radians(20.0)) @ R, [0, 0, 500.0])
     shifted = pose(R, [0, 0, 520.0])  # 20 mm > 5 % of 100
     assert distinct(np.stack([a, near, turned, shifted, a]), diameter=100.0) == [0, 2, 3]
+
+
+@pytest.fixture(scope="module")
+def half_hidden_bar():
+    """A 120 × 40 × 30 mm bar on the optical axis at 700 mm seen from above, its x < 0 half behind a plate at
+    500 mm, a wall at 1000 mm behind everything. Returns the model, its true pose, the view and a pose slid
+    60 mm along the bar that puts the bar's hidden half where the camera saw the wall."""
+    bar = trimesh.creation.box((120.0, 40.0, 30.0))
+    plate = trimesh.creation.box((400.0, 600.0, 2.0))
+    wall = trimesh.creation.box((3000.0, 3000.0, 2.0))
+    V, F = np.asarray(bar.vertices), np.asarray(bar.faces)
+    model = ObjectModel(1, V, F, diameter_of(V))
+    true, slid = pose(np.eye(3), [0.0, 0.0, 700.0]), pose(np.eye(3), [60.0, 0.0, 700.0])
+    depth, label = DepthRenderer(K, 640, 480).render(
+        [(V, F), (plate.vertices, plate.faces), (wall.vertices, wall.faces)],
+        [(np.eye(3), true[:3, 3]), (np.eye(3), [-200.0, 0.0, 500.0]), (np.eye(3), [0.0, 0.0, 1000.0])],
+    )
+    return model, true, slid, View(depth, label == 0, K)
+
+
+def test_silhouette_ignores_hidden_parts_and_penalises_what_leaves_the_mask(half_hidden_bar):
+    model, true, slid, view = half_hidden_bar
+    assert 0.3 < view.mask.mean() * 640 * 480 / (0.5 * 120 * 40 * (572.0 / 685.0) ** 2) < 1.7  # half the top
+    samples, normals = sample_surface(model, 4000, 0)
+    away = pose(np.eye(3), [-150.0, 0.0, 700.0])  # wholly behind the plate: nothing to judge
+    poses = np.stack([true, slid, away])  # (3, 4, 4)
+    e_true, e_slid, e_away = Silhouette(view, 20.0, 5.0).excess(samples, normals, poses)
+    assert e_true < 0.02  # the hidden half lands on the plate, in front of it: no penalty
+    # slid: of the visible top face x ∈ [0, 120], the half beyond x = 60 lands ≥ 5 px off the mask on the wall
+    assert 0.4 < e_slid < 0.6
+    assert e_away == 1.0
+    # a tolerance wider than the slide (100 px) charges it a fraction
+    assert Silhouette(view, 20.0, 100.0).excess(samples, normals, slid[None])[0] < e_slid / 2
+
+
+def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(half_hidden_bar):
+    """Both poses put every target point on the bar (the distance ranking cannot tell them apart); only the
+    view shows that the slid one would cover the wall beside the mask."""
+    model, true, slid, view = half_hidden_bar
+    y = target_cloud(view.depth_mm, view.mask, K, model.size, np.random.default_rng(0))
+
+    class SlidFirst(RegistrationMethod):
+        def register(self, model, target, init=None, view=None):
+            return RegistrationResult(slid[:3, :3], slid[:3, 3], 0.5, candidates=np.stack([slid, true]))
+
+    trunc = surface_fitness(SurfaceCache().index(model), y, np.stack([slid, true]), 10.0)[1]
+    assert np.all(trunc < 1.0), trunc
+    res = Refined(SlidFirst()).register(model, y, None, view)
+    assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.0

@@ -1,8 +1,9 @@
 """One interface for every registration method (learned and classical), as Open3D's pipelines.
 
-A method takes the object model, a target cloud in the camera frame (mm) and an optional initial
-pose, and returns a :class:`RegistrationResult` (model→camera pose in mm, a score, the matches it
-used, timings). Methods are swappable and compose with ICP refinement.
+A method takes the object model, a target cloud in the camera frame (mm), an optional initial pose
+and, optionally, the :class:`View` the cloud was cut from, and returns a :class:`RegistrationResult`
+(model→camera pose in mm, a score, the matches it used, timings). Methods are swappable and compose
+with ICP refinement, which is the one that reads the view (methods/refine.py).
 """
 
 from __future__ import annotations
@@ -14,6 +15,17 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from posereg.bop.types import ObjectModel
+
+
+@dataclass(frozen=True)
+class View:
+    """The depth image a target cloud was cut from. The cloud holds only the mask's pixels; the view lets a
+    verification also see where the object is *not*: a pose whose model sticks out of the mask in front
+    of what the camera saw is wrong even when every target point lies on the model."""
+
+    depth_mm: np.ndarray  # (H, W) mm, 0 = missing
+    mask: np.ndarray  # (H, W) bool, the instance's visible pixels
+    K: np.ndarray  # (3, 3) camera intrinsics
 
 
 @dataclass
@@ -48,16 +60,23 @@ class RegistrationMethod(ABC):
 
     @abstractmethod
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
-        """model: the object (mm); target: (N, 3) camera-frame points (mm); init: optional 4×4 pose."""
+        """model: the object (mm); target: (N, 3) camera-frame points (mm); init: optional 4×4 pose;
+        view: the image the target came from, if known (only verification uses it)."""
 
     def register_batch(
         self,
         models: Sequence[ObjectModel],
         targets: Sequence[np.ndarray],
         inits: Sequence[np.ndarray | None] | None = None,
+        views: Sequence[View | None] | None = None,
     ) -> list[RegistrationResult]:
         """Register many pairs; the default loops, learned methods run one batched forward pass."""
         inits = inits if inits is not None else [None] * len(models)
-        return [self.register(m, y, i) for m, y, i in zip(models, targets, inits, strict=True)]
+        views = views if views is not None else [None] * len(models)
+        return [self.register(m, y, i, v) for m, y, i, v in zip(models, targets, inits, views, strict=True)]

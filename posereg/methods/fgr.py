@@ -8,7 +8,7 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.fpfh import FPFHParams, ModelFeatureCache, scene_features
 from posereg.methods.ransac import result_of
 
@@ -40,7 +40,11 @@ class FGRMethod(RegistrationMethod):
         self.iterations = iterations
 
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
         """Global: ``init`` is ignored."""
         t0 = time.perf_counter()

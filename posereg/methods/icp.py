@@ -15,7 +15,7 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 
 _REG = o3d.pipelines.registration
 
@@ -226,7 +226,11 @@ class ICPMethod(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)
 
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
         t0 = time.perf_counter()
         surface = self.surfaces.get(model)

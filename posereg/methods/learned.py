@@ -35,7 +35,7 @@ from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, source_cloud
 from posereg.geometry.transforms import cube_group
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.training.checkpoint import load_checkpoint
 from posereg.training.trainer import resolve_device
@@ -142,7 +142,11 @@ class LearnedMethod(RegistrationMethod):
         return rng.choice(n_points, N, replace=n_points < N)
 
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
         return self.register_batch([model], [target], [init])[0]
 
@@ -151,7 +155,9 @@ class LearnedMethod(RegistrationMethod):
         models: Sequence[ObjectModel],
         targets: Sequence[np.ndarray],
         inits: Sequence[np.ndarray | None] | None = None,
+        views: Sequence[View | None] | None = None,
     ) -> list[RegistrationResult]:
+        """The network sees the clouds only; ``views`` are accepted for the uniform interface."""
         inits = list(inits) if inits is not None else [None] * len(models)
         jobs = []  # (pair, hypothesis rotation)
         src_m, tgt_m, tgt_idx, tau = [], [], [], []

@@ -14,7 +14,7 @@ import numpy as np
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.fpfh import FPFHParams, scene_features
 from posereg.methods.icp import invert, model_key, surface_cloud
 
@@ -68,7 +68,11 @@ class PPFMethod(RegistrationMethod):
         return self._detectors[key]
 
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
         """Global: ``init`` is ignored."""
         t0 = time.perf_counter()

@@ -13,7 +13,7 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.fpfh import Featured, FPFHParams, ModelFeatureCache, scene_features
 from posereg.methods.icp import invert
 
@@ -72,7 +72,11 @@ class RANSACMethod(RegistrationMethod):
         self.seed = seed
 
     def register(
-        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None = None
+        self,
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None = None,
+        view: View | None = None,
     ) -> RegistrationResult:
         """Global: ``init`` is ignored."""
         t0 = time.perf_counter()
