@@ -31,6 +31,8 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--resume", action="store_true")
+    ap.add_argument("--init", type=Path, default=None, help="fine-tune from this checkpoint's weights")
+    ap.add_argument("--lr", type=float, default=None, help="override the preset's learning rate")
     ap.add_argument("--iterations", type=int, default=None, help="override the preset (extends --resume)")
     ap.add_argument("--nll-balance", type=float, default=None, help="weight of matched pairs in the NLL")
     ap.add_argument(
@@ -40,7 +42,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     cache = load_cache(a.cache)
     config = make_config(
-        a.preset, norm=a.norm, seed=a.seed, iterations=a.iterations, nll_balance=a.nll_balance
+        a.preset, norm=a.norm, seed=a.seed, iterations=a.iterations, nll_balance=a.nll_balance, lr=a.lr
     )
     if a.rotation:
         start, end, ramp = (float(v) for v in a.rotation.split(","))
@@ -54,7 +56,14 @@ def main() -> None:
             print(f"[{time.time() - t0:6.0f}s] step {d['step']} loss {d['loss']}{extra}", flush=True)
 
     r = train(
-        cache, config, a.out, device="cpu", resume=a.resume, max_seconds=a.minutes * 60, callback=report
+        cache,
+        config,
+        a.out,
+        device="cpu",
+        resume=a.resume,
+        init=a.init,
+        max_seconds=a.minutes * 60,
+        callback=report,
     )
     cpu = time.process_time()
     print(

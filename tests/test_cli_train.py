@@ -33,6 +33,17 @@ def test_tiny_run(cache_dir, tmp_path, capsys):
     # continuing with another network configuration is refused
     rc = main([*base, "--norm", "batch", "--resume"])
     assert rc == 2 and "another model" in _err_line(capsys)
+    # fine-tuning: a new run from the first one's weights; from a missing or mismatched checkpoint refused
+    ft = ["train", "--data", str(cache_dir), "--preset", "tiny", "--device", "cpu", "--iterations", "2"]
+    assert main([*ft, "--out", str(tmp_path / "ft"), "--lr", "1e-4", "--init", str(out / "best.pt")]) == 0
+    capsys.readouterr()
+    assert json.loads((tmp_path / "ft" / "summary.json").read_text())["init"]["checkpoint"] == str(
+        out / "best.pt"
+    )
+    assert main([*ft, "--out", str(tmp_path / "ft2"), "--init", str(tmp_path / "none.pt")]) == 2
+    assert "none.pt" in _err_line(capsys) and not (tmp_path / "ft2" / "last.pt").exists()
+    assert main([*ft, "--out", str(tmp_path / "ft3"), "--norm", "batch", "--init", str(out / "best.pt")]) == 2
+    assert "another model configuration" in _err_line(capsys)
 
 
 def test_missing_and_corrupt_cache(tmp_path, capsys):

@@ -69,6 +69,28 @@ def test_resume_after_kill_equals_uninterrupted_run(cache, tmp_path):
     assert logged == [r["step"] for r in _rows(tmp_path / "a") if "loss" in r]  # no duplicate or lost rows
 
 
+def test_init_starts_a_new_run_from_another_checkpoints_weights(cache, tmp_path):
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(make_config("tiny"), iterations=4, ckpt_every=2, val_every=4, log_every=1)
+    train(cache, cfg, tmp_path / "a", device="cpu")
+    a = read_checkpoint(tmp_path / "a" / "last.pt")
+    # lr ~0: Adam (steps ≈ lr) leaves every parameter where the init put it (BN statistics may move)
+    frozen = dataclasses.replace(cfg, iterations=2, lr=1e-12)
+    result = train(cache, frozen, tmp_path / "b", device="cpu", init=tmp_path / "a" / "last.pt")
+    b = read_checkpoint(tmp_path / "b" / "last.pt")
+    assert result.step == 2 and b["step"] == 2  # a new run: its own step count
+    params = [k for k in a["model_state"] if "running_" not in k and "num_batches" not in k]
+    assert params and all(torch.allclose(a["model_state"][k], b["model_state"][k], atol=1e-9) for k in params)
+    fresh = read_checkpoint(train(cache, frozen, tmp_path / "c", device="cpu").run_dir / "last.pt")
+    assert not all(torch.allclose(a["model_state"][k], fresh["model_state"][k], atol=1e-3) for k in params)
+    origin = {"checkpoint": str(tmp_path / "a" / "last.pt"), "step": 4}
+    assert b["init"] == origin
+    assert json.loads((tmp_path / "b" / "summary.json").read_text())["init"] == origin
+    wider = dataclasses.replace(frozen, model=dataclasses.replace(cfg.model, emb_dims=cfg.model.emb_dims * 2))
+    with pytest.raises(PoseregError, match="another model configuration"):
+        train(cache, wider, tmp_path / "d", device="cpu", init=tmp_path / "a" / "last.pt")
+
+
 def test_non_finite_steps_are_skipped_counted_and_never_saved(cache, tmp_path, monkeypatch):
     real = trainer_mod.compute_loss
     calls = {"n": 0}

@@ -75,6 +75,9 @@ def train(
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda."),
     seed: int = typer.Option(0, "--seed", help="Seed (weights, data stream, validation split)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
+    init: Path = typer.Option(
+        None, "--init", help="Fine-tune: start from this checkpoint's weights (fresh optimizer, step 0)."
+    ),
     workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
     split: str = typer.Option(None, "--split", help="BOP root only: training split (default: preset's)."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (validate + checkpoint) after this."),
@@ -136,6 +139,7 @@ def train(
             out,
             device=device,
             resume=resume,
+            init=init,
             workers=workers,
             max_seconds=max_minutes * 60 if max_minutes else None,
             callback=on_step,

@@ -8,6 +8,10 @@
   end: loss, predicted matches, true matches (within the GT-assignment distance), inlier recall
   (true predicted / GT-labelled), rotation error; ``best.pt`` keeps the highest accuracy at 10°
   (ties: lower median rotation error).
+- Fine-tuning (``init``): a new run that starts from another checkpoint's weights (same model config) with
+  a fresh Adam at ``config.lr`` and step 0, e.g. a lower learning rate after a constant-rate run, or real or
+  new-object data after synthetic pre-training. The run records where it started (``init`` in
+  ``summary.json`` and its checkpoints), so a resumed fine-tune still knows.
 - A non-finite loss or gradient skips the step (no update), is counted and reported; checkpoints refuse
   non-finite weights.
 - Only rank 0 writes: ``last.pt``, ``best.pt``, ``metrics.jsonl`` (one JSON line per log/validation),
@@ -220,11 +224,14 @@ def train(
     *,
     device: str = "auto",
     resume: bool = False,
+    init: str | Path | None = None,
     workers: int = 0,
     max_seconds: float | None = None,
     callback: Callable[[dict], None] | None = None,
 ) -> TrainResult:
-    """Train ``config`` on ``cache`` into ``run_dir``; ``callback`` gets a dict after every step."""
+    """Train ``config`` on ``cache`` into ``run_dir``; ``callback`` gets a dict after every step.
+
+    init: a checkpoint whose weights the run starts from (ignored when ``resume`` continues a run)."""
     run_dir = Path(run_dir)
     dinfo = _dist_from_env()
     if dinfo.world > 1 and not dist.is_initialized():
@@ -255,6 +262,13 @@ def train(
     model = build_model(mc).to(dev)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     start, skipped, best, best_metrics = 0, 0, None, None
+    origin = ckpt.get("init") if ckpt is not None else None  # {"checkpoint", "step"} of a fine-tune
+    if ckpt is None and init is not None:
+        first = read_checkpoint(init)
+        if first.get("model_config") != mc.to_dict():
+            raise input_error(init, "checkpoint has another model configuration than this run")
+        model.load_state_dict(first["model_state"])
+        origin = {"checkpoint": str(init), "step": int(first.get("step", 0))}
     if ckpt is not None:
         model.load_state_dict(ckpt["model_state"])
         optimizer.load_state_dict(ckpt["optimizer_state"])
@@ -314,6 +328,7 @@ def train(
             skipped_steps=skipped,
             best_metrics=best_metrics,
             torch_rng=torch.get_rng_state(),
+            init=origin,
         )
 
     def validate(step: int) -> dict:
@@ -384,6 +399,7 @@ def train(
                 "last_val": last_val,
                 "device": str(dev),
                 "world_size": dinfo.world,
+                "init": origin,
             },
         )
     return TrainResult(run_dir, step, skipped, sps, seconds, best_metrics, last_val)
