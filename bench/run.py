@@ -59,15 +59,20 @@ class Mode:
     ppf_images: int  # images of each real set in the PPF subset (evenly spaced)
     main_iterations: int | None  # training steps of the main pair, DCP-MN and DCP-BN (None: the preset's)
     preset: str = "cpu"
+    # then the main pair is fine-tuned (`train --init`) this many steps at this learning rate (None: not)
+    finetune: tuple[int, float] | None = None
 
 
 MODES = {
-    "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, main_iterations=20, preset="tiny"),  # the runner, ~2 min
+    # the runner, ~2 min (with a fine-tune stage, as in full)
+    "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, main_iterations=20, preset="tiny", finetune=(10, 1e-4)),
     "quick": Mode("quick", 4, 20, 8, 200, 8, 1, main_iterations=200),
     # DCP-MN and its no-MN twin train the cpu preset's whole 7000 steps (~34 min side by side, one core
     # each); the other networks 1500 (~8 min each): all five at 7000 would take ~2 h here
     # PPF (~1 s per YCB-V instance) on 12 of the 60 YCB-V frames (~50 instances) and LM-O's one frame
-    "full": Mode("full", 8, 40, 16, 1500, None, 12, main_iterations=None),
+    # the main pair's constant-rate run still improves at its end; 2000 more steps at a tenth of the rate
+    # raised DCP-MN's validation accuracy (< 10°) from 0.23 to 0.27 in ~10 min (docs/EXPERIMENTS.md)
+    "full": Mode("full", 8, 40, 16, 1500, None, 12, main_iterations=None, finetune=(2000, 1e-4)),
 }
 
 
@@ -180,22 +185,40 @@ def make_cache(work: Path, synth: Path, seed: int) -> Path:
 # --- training ------------------------------------------------------------------------------------
 
 
-def _train_args(net: Network, cache: Path, run: Path, mode: Mode, seed: int) -> list[str]:
+def _run_dir(work: Path, net: Network, stage: int) -> Path:
+    """Stage 0 trains ``net``; stage 1 fine-tunes stage 0's best checkpoint (Mode.finetune)."""
+    return work / "runs" / (net.name if stage == 0 else f"{net.name}-ft")
+
+
+def _stage_overrides(net: Network, mode: Mode, stage: int) -> tuple[int | None, float | None]:
+    """(iterations, lr) of a stage; None keeps the preset's."""
+    if stage == 1:
+        assert mode.finetune is not None
+        return mode.finetune
+    return steps(net, mode), None
+
+
+def _train_args(net: Network, cache: Path, work: Path, mode: Mode, seed: int, stage: int = 0) -> list[str]:
+    run = _run_dir(work, net, stage)
     args = ["train", "--data", str(cache), "--model", net.model, "--preset", mode.preset, "--out", str(run)]
     args += ["--norm", net.norm, "--loss", net.loss, "--seed", str(seed), "--device", "auto"]
-    if steps(net, mode):
-        args += ["--iterations", str(steps(net, mode))]
+    iterations, lr = _stage_overrides(net, mode, stage)
+    if iterations:
+        args += ["--iterations", str(iterations)]
+    if stage == 1:
+        args += ["--lr", str(lr), "--init", str(_run_dir(work, net, 0) / "best.pt")]
     if (run / "last.pt").is_file():
         args.append("--resume")  # an interrupted benchmark continues its runs
     return args
 
 
-def _same_config(run: Path, net: Network, mode: Mode, seed: int) -> bool:
+def _same_config(run: Path, net: Network, mode: Mode, seed: int, stage: int = 0) -> bool:
     """Whether the finished run in ``run`` was trained with the configuration this benchmark asks for."""
     from posereg.training import make_config
 
+    iterations, lr = _stage_overrides(net, mode, stage)
     want = make_config(
-        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=steps(net, mode)
+        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=iterations, lr=lr
     )
     try:
         have = json.loads((run / "config.json").read_text())
@@ -205,43 +228,54 @@ def _same_config(run: Path, net: Network, mode: Mode, seed: int) -> bool:
 
 
 def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, seed: int, parallel: int):
-    """Train (or reuse) ``nets``, ``parallel`` at a time (one thread each); → {name: (best.pt, summary)}."""
+    """Train (or reuse) ``nets``, ``parallel`` at a time (one thread each), each main network then fine-tuned
+    when the mode says so; → {name: (best.pt of its last stage, that stage's summary)}."""
     out: dict[str, tuple[Path, dict]] = {}
-    running: list[tuple[Network, subprocess.Popen, float]] = []
-    todo = list(nets)
+    running: list[tuple[Network, int, subprocess.Popen, float]] = []
+    todo = [(n, 0) for n in nets]
     env = {**os.environ, "OMP_NUM_THREADS": "1"} if parallel > 1 else dict(os.environ)
 
-    def finish(net: Network, proc: subprocess.Popen, t0: float) -> None:
-        run = work / "runs" / net.name
+    def done(net: Network, stage: int, summary: dict) -> None:
+        if stage == 0 and net.main and mode.finetune:
+            todo.insert(0, (net, 1))  # the fine-tune starts next
+        else:
+            out[net.name] = (_run_dir(work, net, stage) / "best.pt", summary)
+
+    def finish(net: Network, stage: int, proc: subprocess.Popen, t0: float) -> None:
+        run = _run_dir(work, net, stage)
         if proc.wait() != 0 or not (run / "best.pt").is_file():
-            raise SystemExit(f"training {net.name} failed (exit {proc.returncode}); see {run}/train.log")
+            raise SystemExit(f"training {run.name} failed (exit {proc.returncode}); see {run}/train.log")
         summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
         summary.setdefault("wall_s", time.perf_counter() - t0)
-        out[net.name] = (run / "best.pt", summary)
-        log(f"  {net.name} trained in {(time.perf_counter() - t0) / 60:.1f} min")
+        log(f"  {run.name} trained in {(time.perf_counter() - t0) / 60:.1f} min")
+        done(net, stage, summary)
 
     while todo or running:
         while todo and len(running) < parallel:
-            net = todo.pop(0)
-            run = work / "runs" / net.name
+            net, stage = todo.pop(0)
+            run = _run_dir(work, net, stage)
             if (run / "best.pt").is_file() and (run / "summary.json").is_file():
-                if _same_config(run, net, mode, seed):
-                    out[net.name] = (run / "best.pt", json.loads((run / "summary.json").read_text()))
+                if _same_config(run, net, mode, seed, stage):
+                    done(net, stage, json.loads((run / "summary.json").read_text()))
                     continue
                 stale = run.with_name(f"{run.name}.stale")
                 shutil.rmtree(stale, ignore_errors=True)
                 run.rename(stale)  # trained with another recipe: kept aside, trained again
-                log(f"  {net.name}: the finished run used another configuration; moved to {stale}")
+                log(f"  {run.name}: the finished run used another configuration; moved to {stale}")
+            later = _run_dir(work, net, 1)
+            if stage == 0 and later.is_dir():  # a fine-tune of an earlier stage-0 run: set aside too
+                shutil.rmtree(later.with_name(f"{later.name}.stale"), ignore_errors=True)
+                later.rename(later.with_name(f"{later.name}.stale"))
             run.mkdir(parents=True, exist_ok=True)
-            args = _train_args(net, cache, run, mode, seed)
-            log(f"training {net.name}: posereg {' '.join(args)}")
+            args = _train_args(net, cache, work, mode, seed, stage)
+            log(f"training {run.name}: posereg {' '.join(args)}")
             logf = open(run / "train.log", "a")  # noqa: SIM115 - closed with the process
             proc = subprocess.Popen(
                 [sys.executable, "-m", "posereg", *args], stdout=logf, stderr=logf, env=env
             )
-            running.append((net, proc, time.perf_counter()))
+            running.append((net, stage, proc, time.perf_counter()))
         for item in list(running):
-            if item[1].poll() is not None:
+            if item[2].poll() is not None:
                 running.remove(item)
                 finish(*item)
         time.sleep(1.0)
@@ -536,6 +570,13 @@ def _steps_text(n: int | None, mode: Mode) -> str:
     return str(n or make_config(mode.preset).iterations)
 
 
+def _main_steps_text(mode: Mode) -> str:
+    text = f"{_steps_text(mode.main_iterations, mode)} steps"
+    if mode.finetune:
+        text += f", then fine-tuned {mode.finetune[0]} steps at learning rate {mode.finetune[1]:g}"
+    return text
+
+
 def write_report(
     path: Path,
     cmd: str,
@@ -595,7 +636,7 @@ def write_report(
             "## Ablations (paper Tables 4–5) — synthetic test split",
             "",
             "`dcp-bn`: plain BatchNorm instead of Match Normalization (paper Table 5), trained like `dcp-mn` "
-            f"({_steps_text(mode.main_iterations, mode)} steps); `dcp-mn-svd`: DCP's SVD loss instead of NLL "
+            f"({_main_steps_text(mode)}); `dcp-mn-svd`: DCP's SVD loss instead of NLL "
             f"(Table 4), trained like `dcp-mn-short` ({_steps_text(mode.iterations, mode)} steps; the same "
             "network as `dcp-mn` at that budget, shown only when the budgets differ). Same data, same seed.",
             "",
@@ -606,9 +647,10 @@ def write_report(
         "## Training",
         "",
         f"All networks: preset `{mode.preset}`, same cache, same seed; `dcp-mn` and `dcp-bn` trained "
-        f"{_steps_text(mode.main_iterations, mode)} steps, the others {_steps_text(mode.iterations, mode)}, "
+        f"{_main_steps_text(mode)}, the others {_steps_text(mode.iterations, mode)} steps, "
         "two at a time with one thread each (so wall time includes sharing the 2 cores). A row given with "
-        "`--checkpoint` shows its own run's summary.",
+        "`--checkpoint` shows its own run's summary; a fine-tune (`train --init`) shows its init's steps "
+        "+ its own, and its own wall and CPU time.",
         "",
         "| Network | steps | wall (min) | CPU (min) | samples/s (wall) | "
         "best validation (step: median rot. error, < 10°) |",
@@ -623,8 +665,10 @@ def write_report(
         )
         wall = s.get("wall_seconds", s.get("wall_s"))
         cpu = s.get("cpu_s")
+        origin = s.get("init")  # a fine-tune: steps of its init + its own (wall and CPU: its own)
+        step = f"{origin['step']} + {s.get('step', '–')}" if origin else s.get("step", "–")
         parts.append(
-            f"| {name} | {s.get('step', '–')} | {_f(wall / 60 if wall else None, 1)} | "
+            f"| {name} | {step} | {_f(wall / 60 if wall else None, 1)} | "
             f"{_f(cpu / 60 if cpu else None, 1)} | {_f(s.get('samples_per_s'), 1)} | {best} |"
         )
     for title, script, extra in EXTRA_SECTIONS:
