@@ -157,3 +157,14 @@ def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(h
     assert np.all(trunc < 1.0), trunc
     res = Refined(SlidFirst()).register(model, y, None, view)
     assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.0
+
+
+def test_a_view_whose_parts_do_not_fit_is_refused():
+    from posereg.errors import PoseregError
+
+    depth = np.zeros((48, 64))
+    View(depth, np.zeros((48, 64), bool), K)  # fits
+    with pytest.raises(PoseregError, match="do not fit"):
+        View(depth, np.zeros((64, 48), bool), K)
+    with pytest.raises(PoseregError, match="do not fit"):
+        View(depth, np.zeros((48, 64), bool), K[:2])

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from posereg.bop.types import ObjectModel
+from posereg.errors import PoseregError
 
 
 @dataclass(frozen=True)
@@ -26,6 +27,11 @@ class View:
     depth_mm: np.ndarray  # (H, W) mm, 0 = missing
     mask: np.ndarray  # (H, W) bool, the instance's visible pixels
     K: np.ndarray  # (3, 3) camera intrinsics
+
+    def __post_init__(self) -> None:
+        depth, mask, K = np.shape(self.depth_mm), np.shape(self.mask), np.shape(self.K)
+        if len(depth) != 2 or mask != depth or K != (3, 3):
+            raise PoseregError(f"view: depth {depth}, mask {mask} and K {K} do not fit together")
 
 
 @dataclass

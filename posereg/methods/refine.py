@@ -31,13 +31,13 @@ real YCB-V instances it took the `cpu` DCP-MN + ICP from AR 0.501 to 0.555 (docs
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.icp import SurfaceCache, SurfaceParams, run_icp, scene_cloud
+from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, run_icp, scene_cloud
 from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
@@ -124,10 +124,12 @@ class Refined(RegistrationMethod):
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
         )
 
-    def _cost(self, model: ObjectModel, fine, view: View | None):
+    def _cost(
+        self, model: ObjectModel, fine: SurfaceDistance, view: View | None
+    ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
         truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess
-        when the view is known."""
+        when the view is known. The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
         tau = self.max_distance_mm / 2
         if view is None:
             return lambda pts, poses: surface_fitness(fine, pts, poses, tau)[1] / tau
