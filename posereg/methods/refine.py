@@ -98,19 +98,22 @@ class Refined(RegistrationMethod):
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
         d = self.max_distance_mm
         near, fine = self.coarse_surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
-        cost = self._cost(model, fine, view)
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         perm = rng.permutation(len(points))
         sub = points[perm[:COARSE_POINTS]]  # (≤128, 3)
         aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
-        order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
-        picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
+        picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
+        if len(aligned) > 1:
+            cost = self._cost(model, fine, view)
+            order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
+            picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         surface = self.surfaces.get(model)
         d_pick, d_final = (s * d for s in FINE_SCALES)
         refined = np.stack(
             [run_icp(scene, surface, aligned[i], (d_pick,), self.mode, self.max_iterations)[0] for i in picks]
         )  # (k, 4, 4)
-        best = refined[int(np.argmin(cost(points, refined)))]  # ties keep the better-ranked pick
+        # ties keep the better-ranked pick
+        best = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
         T, _ = run_icp(scene, surface, best, (d_final,), self.mode, self.max_iterations)
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         dt = time.perf_counter() - t0
