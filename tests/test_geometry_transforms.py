@@ -113,3 +113,16 @@ def test_diameter_of():
     assert tf.diameter_of(cube) == pytest.approx(np.sqrt(10**2 + 20**2 + 40**2))
     flat = np.array([[0, 0, 0], [3, 0, 0], [0, 4, 0], [1, 1, 0]], dtype=float)  # no 3D hull
     assert tf.diameter_of(flat) == pytest.approx(5.0)
+
+
+def test_rotvec_to_matrix_is_rodrigues_batched():
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(4, 2, 3))  # (4, 2, 3) rotation vectors
+    R = tf.rotvec_to_matrix(w)  # (4, 2, 3, 3)
+    for i in range(4):
+        for j in range(2):
+            angle = np.linalg.norm(w[i, j])
+            np.testing.assert_allclose(R[i, j], tf.axis_angle(w[i, j], angle), atol=1e-12)
+    np.testing.assert_allclose(tf.rotvec_to_matrix(np.zeros(3)), np.eye(3), atol=0)
+    small = tf.rotvec_to_matrix(np.array([1e-9, 0.0, 0.0]))  # first order: I + [w]×
+    assert small[2, 1] == pytest.approx(1e-9, rel=1e-6) and small[1, 2] == pytest.approx(-1e-9, rel=1e-6)

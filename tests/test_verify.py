@@ -75,8 +75,8 @@ def test_surface_grid_is_the_exact_distance_up_to_a_cell(square):
 
 @pytest.mark.parametrize(("lookup", "deg", "mm"), [("kd-tree", 2.0, 3.0), ("grid", 3.0, 4.0)])
 def test_align_batch_recovers_the_pose_from_every_nearby_start(lookup, deg, mm):
-    """From 15° and 10–16 mm off to within deg and mm; the grid's correspondences are the samples nearest
-    the cells' centres (cells ≈ 4.5 mm here), hence its looser bound (the fine ICP stage follows it)."""
+    """Point-to-plane from 15° and 10–16 mm off to within deg and mm; the grid's correspondences are the
+    samples nearest the cells' centres (cells ≈ 3 mm here), hence its looser bound (finer stages follow)."""
     model_mesh = make_object("drill", 200.0, np.random.default_rng(1))
     V, F = np.asarray(model_mesh.vertices), np.asarray(model_mesh.faces)
     model = ObjectModel(1, V, F, diameter_of(V))
@@ -89,16 +89,36 @@ def test_align_batch_recovers_the_pose_from_every_nearby_start(lookup, deg, mm):
             for ax, off in [([1, 0, 0], [10, 0, 0]), ([0, 1, 0], [0, -10, 5]), ([0.3, 0.2, 1], [0, 0, -15])]
         ]
     )  # (3, 4, 4), 15° and 10–16 mm off
-    samples = np.asarray(surface_cloud(model, 200.0 / 40, 5000, 0).points)  # 5 mm spacing
-    surface = SurfaceDistance(samples) if lookup == "kd-tree" else SurfaceGrid(samples, margin_mm=80.0)
-    out = align_batch(surface, Y[:128], starts, (80.0, 40.0, 20.0), 8)
+    cloud = surface_cloud(model, 200.0 / 40, 5000, 0)  # 5 mm spacing
+    samples, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
+    surface = SurfaceDistance(samples) if lookup == "kd-tree" else SurfaceGrid(samples, margin_mm=40.0)
+    out = align_batch(surface, normals, Y[:128], starts, (40.0, 20.0), 6)
     for T in out:
         assert rotation_error_deg(T[:3, :3], R) < deg
         assert np.linalg.norm(T[:3, 3] - t) < mm
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-9)
     # a start with no scene point within the distance keeps its pose
     far = pose(np.eye(3), [5000.0, 0.0, 0.0])[None]
-    np.testing.assert_array_equal(align_batch(surface, Y, far, (20.0,), 3), far)
+    np.testing.assert_array_equal(align_batch(surface, normals, Y, far, (20.0,), 3), far)
+
+
+def test_align_batch_on_one_plane_fixes_the_offset_and_leaves_the_free_motions(square):
+    """A view of a single face constrains only the distance along its normal and the two tilts: the step
+    recovers those and does not invent a slide or a turn within the plane (the damped directions)."""
+    normals = np.tile([0.0, 0.0, 1.0], (len(square), 1))
+    true = pose(axis_angle([1.0, 0.5, 0.0], np.radians(2.0)), [0.0, 0.0, 5.0])  # tilted 2°, 5 mm up
+    scene = square[::7] @ true[:3, :3].T + true[:3, 3]  # (≈1458, 3) camera frame
+    start = pose(np.eye(3), [3.0, -2.0, 0.0])[None]  # slid 3.6 mm within the plane, 5 mm low, not tilted
+    for surface in (SurfaceDistance(square), SurfaceGrid(square, margin_mm=20.0)):
+        T = align_batch(surface, normals, scene, start, (20.0,), 10)[0]
+        # every scene point back on the plane z = 0 of the model
+        np.testing.assert_allclose(to_model_frame(scene, T[None])[0][:, 2], 0.0, atol=0.05)
+        n_cam = T[:3, :3] @ [0.0, 0.0, 1.0]
+        assert np.degrees(np.arccos(n_cam @ true[:3, :3][:, 2])) < 0.05  # the tilt is recovered
+        # in-plane: the slide stays the start's (up to the tilt's lever arm), the turn about the normal ~0
+        assert np.linalg.norm(T[:2, 3] - [3.0, -2.0]) < 0.5
+        z_turn = np.degrees(np.arctan2(T[1, 0] - T[0, 1], T[0, 0] + T[1, 1]))
+        assert abs(z_turn) < 0.2
 
 
 def test_distinct_drops_near_duplicates_in_order():

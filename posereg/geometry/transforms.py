@@ -61,6 +61,17 @@ def axis_angle(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
 
 
+def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) (axis × angle, radians) → rotation matrices (..., 3, 3) (Rodrigues)."""
+    w = np.asarray(w, dtype=np.float64)
+    theta = np.linalg.norm(w, axis=-1)[..., None, None]  # (..., 1, 1)
+    k = w / np.maximum(theta[..., 0], 1e-300)  # (..., 3) unit axis (any axis when theta = 0)
+    Kx = np.zeros((*w.shape[:-1], 3, 3))  # (..., 3, 3) cross-product matrix of k
+    Kx[..., 0, 1], Kx[..., 0, 2], Kx[..., 1, 2] = -k[..., 2], k[..., 1], -k[..., 0]
+    Kx[..., 1, 0], Kx[..., 2, 0], Kx[..., 2, 1] = k[..., 2], -k[..., 1], k[..., 0]
+    return np.eye(3) + np.sin(theta) * Kx + (1.0 - np.cos(theta)) * (Kx @ Kx)
+
+
 def euler_zyx(z: float, y: float, x: float) -> np.ndarray:
     """R = Rz(z) Ry(y) Rx(x), angles in radians (the official code's augmentation)."""
     return axis_angle([0, 0, 1], z) @ axis_angle([0, 1, 0], y) @ axis_angle([1, 0, 0], x)

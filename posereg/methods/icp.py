@@ -66,10 +66,15 @@ class SurfaceDistance:
         idx, _ = self._nns.knn_search(o3d.core.Tensor(np.ascontiguousarray(points, np.float32)), 1)
         return idx.numpy()[:, 0]
 
+    def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (..., 3) model frame → index of the nearest sample (...) and its distance (...), mm."""
+        idx = self.nearest(points.reshape(-1, 3)).reshape(points.shape[:-1])
+        return idx, np.linalg.norm(self.samples[idx] - points, axis=-1)
+
     def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """points (..., 3) model frame → nearest samples (..., 3) and their distances (...), mm."""
-        c = self.samples[self.nearest(points.reshape(-1, 3))].reshape(points.shape)
-        return c, np.linalg.norm(c - points, axis=-1)
+        idx, d = self.lookup(points)
+        return self.samples[idx], d
 
 
 class SurfaceGrid:
@@ -93,16 +98,22 @@ class SurfaceGrid:
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (C, 3), C ≤ ~max_cells
         self.table = SurfaceDistance(self.samples).nearest(centres)  # (C,) sample index per cell, flat
 
-    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """points (..., 3) model frame → looked-up samples (..., 3) and their distances (...), mm."""
+    def lookup(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (..., 3) model frame → index of the looked-up sample (...) and its distance (...), mm
+        (∞ outside the grid)."""
         p = points.reshape(-1, 3)  # (Q, 3)
         ijk = np.floor((p - self.lo) / self.cell).astype(np.int64)  # (Q, 3)
         inside = ((ijk >= 0) & (ijk < self.shape)).all(1)  # (Q,)
         ijk = np.minimum(np.maximum(ijk, 0), self.shape - 1)
-        c = self.samples[self.table[(ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]]]
-        d = np.linalg.norm(c - p, axis=1)  # (Q,)
+        idx = self.table[(ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]]  # (Q,)
+        d = np.linalg.norm(self.samples[idx] - p, axis=1)  # (Q,)
         d[~inside] = np.inf
-        return c.reshape(points.shape), d.reshape(points.shape[:-1])
+        return idx.reshape(points.shape[:-1]), d.reshape(points.shape[:-1])
+
+    def closest(self, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """points (..., 3) model frame → looked-up samples (..., 3) and their distances (...), mm."""
+        idx, d = self.lookup(points)
+        return self.samples[idx], d
 
 
 class SurfaceCache:

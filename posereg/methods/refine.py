@@ -4,28 +4,31 @@
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
    (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
-   point-to-point ICP of 128 scene points to a coarse surface sample (looked up in a voxel grid,
-   :class:`~posereg.methods.icp.SurfaceGrid`) at 4×, 2× and 1× ``max_distance_mm`` (8 steps each).
+   point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
+   a voxel grid, :class:`~posereg.methods.icp.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
+   each).
 2. **Rank**: by the mean distance of 256 scene points to the model surface, each truncated at
    ``max_distance_mm``/2, over that cap; when the :class:`~posereg.methods.base.View` is known, plus
    ``SILHOUETTE_WEIGHT`` × how far the model's visible samples fall off the instance mask
    (:class:`~posereg.methods.verify.Silhouette`). Lower is better; near-duplicate poses (< 5°, < 5 % of
    the diameter) count once.
-3. **Fine**: Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) on all
-   scene points from the best ``keep`` at ``max_distance_mm``; the best of them by the same ranking gets a
-   last ICP at half that distance and is the pose.
+3. **Fine**: the best ``keep`` get the same point-to-plane ICP on all scene points with exact nearest
+   samples (a KD-tree built once per object) at ``max_distance_mm``; the best of them by the same ranking
+   gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) at half that
+   distance and is the pose.
 
 Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
-methods. Why this design: on a `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses)
-one Open3D ICP at 20 mm from the network's pick put 46 % under 10°, the same from its top 3 54 %, and the
-scheme above 79 % at ≈ 52 ms per instance (docs/EXPERIMENTS.md); the right pose is often not the
-network's first pick but is within a wider ICP basin of one of its hypotheses. The truncated mean
-distance ranks better than the fraction of points within the threshold, which saturates: on YCB-V boxes and
-cans a flipped pose explains every visible point within 10 mm, only less closely (78.8 vs 76.1 % on the
-synthetic split, best 3 refined). Scene-to-model distances cannot see a pose that fits the visible points
-but puts the rest of the object where the camera saw something else; the silhouette term does: on the 260
-real YCB-V instances it took the `cpu` DCP-MN + ICP from AR 0.501 to 0.555 (docs/EXPERIMENTS.md).
+methods. Why this design (docs/EXPERIMENTS.md): the right pose is often not the network's first pick but is
+within an ICP basin of one of its hypotheses, so every hypothesis is aligned before any is chosen. Aligned
+point-to-point, a box or a can creeps along its faces and the right hypothesis often ranks below a flip
+that fits the visible side as well; point-to-plane lets faces slide and converges in a few steps: on the 260
+real YCB-V instances (the `cpu` DCP-MN, 24 hypotheses) the picks within MSSD < 0.1·diameter went from 106
+to 143 and the stage from 52 to 29 ms, and Open3D ICP, which rebuilds a KD-tree of the model surface per
+call (~4 ms of a ~6.5 ms call), now runs once. The truncated mean distance ranks better than the fraction of
+points within the threshold, which saturates (78.8 vs 76.1 % < 10° on a synthetic split); scene-to-model
+distances cannot see a pose that fits the visible points but puts the rest of the object where the camera
+saw something else, the silhouette term does (YCB-V AR 0.501 → 0.555 when it came).
 """
 
 from __future__ import annotations
@@ -44,11 +47,11 @@ ICP_MODES = ("point", "plane")
 CANDIDATES = 24  # default poses verified: every rotation hypothesis of a learned method
 KEEP = 3  # default coarse poses refined with Open3D ICP
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
-COARSE_SCALES = (4.0, 2.0, 1.0)  # coarse stages' distances, × max_distance_mm
-COARSE_ITERATIONS = 8  # nearest-neighbour + Kabsch steps per coarse stage
+COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
+COARSE_ITERATIONS = 6  # point-to-plane steps per coarse stage (at most)
 RANK_POINTS = 256  # scene points that rank the coarse poses (the picks' final ranking uses all of them)
-FINE_SCALES = (1.0, 0.5)  # Open3D ICP distances × max_distance_mm: of every pick, then of the best pick
-COARSE_SURFACE = SurfaceParams(n_samples=5000, voxel_rel=1.0 / 40.0)  # what the coarse stage aligns to
+FINE_SCALES = (1.0, 0.5)  # distances × max_distance_mm: the picks' batched ICP, then Open3D ICP of the best
+FINE_ITERATIONS = 10  # point-to-plane steps of the picks (at most)
 SILHOUETTE_SURFACE = SurfaceParams(n_samples=2000, voxel_rel=1.0 / 200.0)  # what is projected into the view
 SILHOUETTE_RADIUS_PX = 5.0  # off the mask by this much or more: the full penalty
 SILHOUETTE_WEIGHT = 4.0  # the silhouette term's weight against the truncated mean distance (÷ its cap)
@@ -77,8 +80,7 @@ class Refined(RegistrationMethod):
         self.mode = mode
         self.max_distance_mm = float(max_distance_mm)
         self.max_iterations = max_iterations
-        self.surfaces = SurfaceCache(surface)  # Open3D ICP and the ranking
-        self.coarse_surfaces = SurfaceCache(COARSE_SURFACE)  # the coarse stage's correspondences
+        self.surfaces = SurfaceCache(surface)  # every stage's correspondences and the ranking
         self.silhouette_surfaces = SurfaceCache(SILHOUETTE_SURFACE)  # samples with normals, projected
         self.name = f"{method.name}+icp" + ("-plane" if mode == "plane" else "")
 
@@ -97,21 +99,21 @@ class Refined(RegistrationMethod):
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
         d = self.max_distance_mm
-        near, fine = self.coarse_surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
+        surface = self.surfaces.get(model)
+        normals = np.asarray(surface.normals)  # (S, 3) unit normals of the dense samples
+        near, fine = self.surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         perm = rng.permutation(len(points))
         sub = points[perm[:COARSE_POINTS]]  # (≤128, 3)
-        aligned = align_batch(near, sub, starts, tuple(s * d for s in COARSE_SCALES), COARSE_ITERATIONS)
+        coarse_mm = tuple(s * d for s in COARSE_SCALES)
+        aligned = align_batch(near, normals, sub, starts, coarse_mm, COARSE_ITERATIONS)  # (H, 4, 4)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         if len(aligned) > 1:
             cost = self._cost(model, fine, view)
             order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
             picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
-        surface = self.surfaces.get(model)
         d_pick, d_final = (s * d for s in FINE_SCALES)
-        refined = np.stack(
-            [run_icp(scene, surface, aligned[i], (d_pick,), self.mode, self.max_iterations)[0] for i in picks]
-        )  # (k, 4, 4)
+        refined = align_batch(fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS)  # (k, 4, 4)
         # ties keep the better-ranked pick
         best = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
         T, _ = run_icp(scene, surface, best, (d_final,), self.mode, self.max_iterations)

@@ -2,11 +2,12 @@
 
 A learned method returns one pose per rotation hypothesis; the right one is often not its first pick but
 lies within ICP's reach. Running Open3D ICP from all of them is slow because every ``registration_icp``
-call rebuilds a KD-tree of the model surface (≈ 3.5 ms for 13k points, more than an iteration costs).
+call rebuilds a KD-tree of the model surface (≈ 4 ms for 15k points, more than its iterations cost).
 Here all H starts are aligned together: one nearest-surface lookup of H·P points per iteration and a
-batched Kabsch. The lookup is a voxel table built once per object (:class:`~posereg.methods.icp.SurfaceGrid`,
-~0.4 ms per 3072 queries; an Open3D ``NearestNeighborSearch`` index takes ~1.7 ms, a ``RaycastingScene`` of
-YCB-V's 15.7k-face meshes 12–17 ms), the ranking uses the exact index of the dense surface.
+batched point-to-plane Gauss-Newton step. The lookup is either a voxel table built once per object
+(:class:`~posereg.methods.icp.SurfaceGrid`, ~0.2 ms per 3072 queries) or the exact KD-tree index of the
+dense surface, also built once (~0.9 ms per 3072 queries; a ``RaycastingScene`` of YCB-V's 15.7k-face
+meshes takes 12–17 ms).
 
 On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
 ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from posereg.geometry.transforms import kabsch
+from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
 from posereg.methods.icp import SurfaceDistance, SurfaceGrid
 
@@ -38,29 +39,56 @@ def surface_fitness(
     return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
 
 
+STEP_DAMPING = 1e-6  # × mean diagonal of each normal matrix: a view of one planar face leaves 3 motions free
+STEP_TOL = (1e-6, 1e-4)  # a stage ends when no pose turns by more (rad) and moves by more (mm) in a step
+
+
 def align_batch(
     surface: SurfaceDistance | SurfaceGrid,
+    normals: np.ndarray,
     points: np.ndarray,
     starts: np.ndarray,
     distances_mm: tuple[float, ...],
     iterations: int,
 ) -> np.ndarray:
-    """Point-to-point ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
+    """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
-    One stage per distance (pairs farther than it are dropped), ``iterations`` nearest-neighbour + Kabsch
-    steps each. A start with fewer than 3 pairs in a stage keeps its pose.
+    ``normals`` (S, 3): unit normals of the surface's samples. One stage per distance (pairs farther than it
+    are dropped), up to ``iterations`` Gauss-Newton steps each (fewer once no pose moves): every scene point
+    is pulled onto the tangent plane of its nearest sample, which lets a face slide along itself, so a box
+    or a can converges in a few steps where point-to-point creeps (on the 260 real YCB-V instances, all 24
+    network hypotheses refined this way put 146 under MSSD < 0.1·d against 113 point-to-point,
+    docs/EXPERIMENTS.md). A start with fewer than 6 pairs in a stage keeps its pose; motions the pairs do
+    not constrain (a single planar face) are damped, not guessed.
     """
-    poses = np.array(starts, np.float64)  # (H, 4, 4)
+    poses = np.array(starts, np.float64)  # (H, 4, 4) model → camera
     points = np.asarray(points, np.float64)  # (P, 3) camera frame
-    y = np.broadcast_to(points, (len(poses), *points.shape))  # (H, P, 3)
+    eye = np.eye(6)
     for dist in distances_mm:
         for _ in range(iterations):
-            c, d = surface.closest(to_model_frame(points, poses))  # (H, P, 3) model frame, (H, P)
-            w = (d < dist).astype(np.float64)  # (H, P)
-            R, t = kabsch(c, y, w)  # camera ≈ R · model + t
-            ok = w.sum(1) >= 3  # (H,)
-            poses[ok, :3, :3] = R[ok]
-            poses[ok, :3, 3] = t[ok]
+            q = to_model_frame(points, poses)  # (H, P, 3) model frame
+            idx, d = surface.lookup(q)  # (H, P), (H, P)
+            s, n = surface.samples[idx], normals[idx]  # (H, P, 3) nearest samples and their normals
+            w = d < dist  # (H, P)
+            ok = w.sum(1) >= 6  # (H,)
+            if not ok.any():
+                break
+            # q moved by a small rotation ω and translation v: residual (q − s)·n + ω·(q × n) + v·n
+            A = np.concatenate([np.cross(q, n), n], axis=-1) * w[..., None]  # (H, P, 6), kept pairs only
+            b = np.einsum("hpk,hpk->hp", s - q, n)  # (H, P) signed distance to each tangent plane
+            AtA = A.transpose(0, 2, 1) @ A  # (H, 6, 6)
+            Atb = (A.transpose(0, 2, 1) @ b[..., None])[..., 0]  # (H, 6)
+            damp = STEP_DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
+            x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
+            x[~ok] = 0.0
+            # q' = dR q + v with q = Rᵀ(p − t)  ⇒  R' = R dRᵀ, t' = t − R' v
+            R = poses[:, :3, :3] @ rotvec_to_matrix(x[:, :3]).transpose(0, 2, 1)  # (H, 3, 3)
+            poses[:, :3, 3] -= (R @ x[:, 3:, None])[..., 0]
+            poses[:, :3, :3] = R
+            if (np.linalg.norm(x[:, :3], axis=1) < STEP_TOL[0]).all() and (
+                np.linalg.norm(x[:, 3:], axis=1) < STEP_TOL[1]
+            ).all():
+                break
     return poses
 
 
