@@ -18,6 +18,24 @@ def test_knn_matches_brute_force():
     assert (idx[..., 0] == torch.arange(25)).all()  # the point itself is its nearest neighbour
 
 
+def test_knn_shares_the_graph_of_rigidly_moved_copies_only():
+    """Rotated and shifted copies (one pair's hypotheses) get the first copy's graph; a cloud that is not
+    congruent to its predecessor (one point moved, or the points reordered) gets its own, exact graph."""
+    torch.manual_seed(0)
+    x0 = torch.randn(3, 40)  # (3, N)
+    R = torch.linalg.qr(torch.randn(3, 3))[0]
+    moved = x0.clone()
+    moved[:, 0] += 1.5  # one point far off: a different graph
+    perm = torch.randperm(40)
+    batch = torch.stack([x0, R @ x0 + 2.0, moved, x0[:, perm]])  # (4, 3, N)
+    idx = knn(batch, 5)  # (4, N, k)
+    for b in range(4):
+        d = torch.cdist(batch[b].T, batch[b].T)
+        ref = d.topk(5, dim=-1, largest=False).indices
+        assert torch.equal(idx[b].sort(-1).values, ref.sort(-1).values)
+    assert not torch.equal(idx[2].sort(-1).values, idx[0].sort(-1).values)
+
+
 def test_knn_feature_space_path_matches_brute_force():
     """Non-3-D inputs (and CUDA tensors) take the topk path: same neighbour sets."""
     torch.manual_seed(0)

@@ -8,6 +8,7 @@ them: it is applied to the input coordinates and after every conv, before BatchN
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -33,18 +34,34 @@ def knn(x: torch.Tensor, k: int) -> torch.Tensor:
     return neg_d2.topk(k, dim=-1).indices  # (B, N, k)
 
 
+CONGRUENT_TOL = 1e-5  # Gram matrices equal to this × their largest entry: the same points, moved rigidly
+
+
 def _knn_open3d(x: torch.Tensor, k: int) -> torch.Tensor:
-    """:func:`knn` for CPU point clouds x: (B, 3, N) → (B, N, k) long."""
+    """:func:`knn` for CPU point clouds x: (B, 3, N) → (B, N, k) long.
+
+    A cloud congruent to the previous one in the batch (equal Gram matrices of the centred points: the same
+    points in the same order, moved rigidly) reuses its graph, which the distances alone determine: a pair's
+    24 rotation hypotheses share one source graph and one target graph (46 of 48 searches saved).
+    """
     from posereg._open3d import o3d
 
     pts = x.detach().transpose(1, 2).contiguous().float().numpy()  # (B, N, 3)
-    out = []
+    out: list[torch.Tensor] = []
+    gram_prev = None
     for cloud in pts:
+        c = cloud - cloud.mean(0)  # (N, 3)
+        gram = c @ c.T  # (N, N) inner products: invariant to rotation and translation
+        scale = float(np.abs(gram).max()) if gram.size else 0.0
+        if gram_prev is not None and np.abs(gram - gram_prev).max() <= CONGRUENT_TOL * scale:
+            out.append(out[-1])
+            continue
         t = o3d.core.Tensor.from_numpy(cloud)
         search = o3d.core.nns.NearestNeighborSearch(t)
         search.knn_index()
         idx, _ = search.knn_search(t, k)  # (N, k) int32, nearest first
         out.append(torch.from_numpy(idx.numpy()).long())
+        gram_prev = gram
     return torch.stack(out)
 
 
