@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from posereg.geometry.transforms import kabsch
 from posereg.models.config import ModelConfig
 from posereg.models.matchnorm import EPS, match_norm
 
@@ -34,34 +35,35 @@ def knn(x: torch.Tensor, k: int) -> torch.Tensor:
     return neg_d2.topk(k, dim=-1).indices  # (B, N, k)
 
 
-CONGRUENT_TOL = 1e-5  # Gram matrices equal to this × their largest entry: the same points, moved rigidly
+CONGRUENT_TOL = 1e-5  # rigid-fit residual below this × the cloud's radius: the same points, moved rigidly
 
 
 def _knn_open3d(x: torch.Tensor, k: int) -> torch.Tensor:
     """:func:`knn` for CPU point clouds x: (B, 3, N) → (B, N, k) long.
 
-    A cloud congruent to the previous one in the batch (equal Gram matrices of the centred points: the same
-    points in the same order, moved rigidly) reuses its graph, which the distances alone determine: a pair's
-    24 rotation hypotheses share one source graph and one target graph (46 of 48 searches saved).
+    A cloud congruent to the previous one in the batch (the same points in the same order, moved rigidly:
+    the Kabsch fit of one onto the other leaves no residual) reuses its graph, which the distances alone
+    determine: a pair's 24 rotation hypotheses share one source graph and one target graph (46 of 48
+    searches saved, ~11 ms of the `cpu` DCP-MN's ~74 per pair).
     """
     from posereg._open3d import o3d
 
-    pts = x.detach().transpose(1, 2).contiguous().float().numpy()  # (B, N, 3)
+    pts = x.detach().transpose(1, 2).contiguous().double().numpy()  # (B, N, 3)
     out: list[torch.Tensor] = []
-    gram_prev = None
+    prev = None  # (N, 3) the last searched cloud
     for cloud in pts:
-        c = cloud - cloud.mean(0)  # (N, 3)
-        gram = c @ c.T  # (N, N) inner products: invariant to rotation and translation
-        scale = float(np.abs(gram).max()) if gram.size else 0.0
-        if gram_prev is not None and np.abs(gram - gram_prev).max() <= CONGRUENT_TOL * scale:
-            out.append(out[-1])
-            continue
-        t = o3d.core.Tensor.from_numpy(cloud)
-        search = o3d.core.nns.NearestNeighborSearch(t)
+        if prev is not None:
+            R, t = kabsch(prev, cloud)  # cloud ≈ R prev + t
+            radius = float(np.abs(cloud - cloud.mean(0)).max())
+            if np.abs(prev @ R.T + t - cloud).max() <= CONGRUENT_TOL * max(radius, 1e-12):
+                out.append(out[-1])
+                continue
+        t32 = o3d.core.Tensor.from_numpy(np.ascontiguousarray(cloud, np.float32))
+        search = o3d.core.nns.NearestNeighborSearch(t32)
         search.knn_index()
-        idx, _ = search.knn_search(t, k)  # (N, k) int32, nearest first
+        idx, _ = search.knn_search(t32, k)  # (N, k) int32, nearest first
         out.append(torch.from_numpy(idx.numpy()).long())
-        gram_prev = gram
+        prev = cloud
     return torch.stack(out)
 
 
