@@ -9,16 +9,25 @@ instance (the whole export divided by its instances) is printed too, as a check 
 Without ``--checkpoint`` the learned method is the paper-size DCP-MN (1024/768 points, k 20, d 512)
 with random weights: timing only, its poses are meaningless.
 
+``--rounds N`` (N > 1): after the cache-building pass of each method, N timed passes of each, alternating
+(A B, B A, A B, ...), so that a slow spell of this shared machine falls on both methods alike rather than on
+whichever ran then; each method's number is the median over its passes, the ratio the median of the per-round
+ratios. ``--max-images N``: N evenly spaced images of the split (all their instances with ``--all``).
+
     .venv/bin/python bench/bench_speed.py [--root ../shared/data/lmo-real/lmo] [--checkpoint RUN/best.pt]
 """
 
 from __future__ import annotations
 
 import argparse
+import functools
+import json
 import sys
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -45,18 +54,56 @@ def paper_checkpoint(folder: Path) -> Path:
     return path
 
 
-def timed_export(ds: BopDataset, split: str, method, out: Path, all_instances: bool, batch_size: int) -> dict:
-    """Second of two passes: {stage: median ms}, plus wall ms per instance."""
-    for _ in range(2):
-        t0 = time.perf_counter()
-        report = export_dataset(
-            ds, split, method, out, all_instances=all_instances, resume=False, batch_size=batch_size
-        )
-        wall = time.perf_counter() - t0
+def timed_export(
+    ds: BopDataset, split: str, method, out: Path, all_instances: bool, batch_size: int, targets: Path | None
+) -> dict:
+    """One export pass: {stage: median ms}, plus wall ms per instance and the instance count."""
+    t0 = time.perf_counter()
+    report = export_dataset(
+        ds,
+        split,
+        method,
+        out,
+        all_instances=all_instances and targets is None,
+        targets_path=targets,
+        resume=False,
+        batch_size=batch_size,
+    )
+    wall = time.perf_counter() - t0
     ms = report.median_ms()
     ms["wall/inst"] = 1000.0 * wall / max(report.n_rows, 1)
     ms["n"] = report.n_rows
     return ms
+
+
+def spaced_targets(ds: BopDataset, split: str, all_instances: bool, n_images: int, path: Path) -> Path:
+    """A targets file with the targets of ``n_images`` evenly spaced images of the split."""
+    targets = ds.all_targets(split) if all_instances else ds.targets(split)
+    images = sorted({(t.scene_id, t.im_id) for t in targets})
+    keep = {images[round(i)] for i in np.linspace(0, len(images) - 1, min(n_images, len(images)))}
+    chosen = [t.__dict__ for t in targets if (t.scene_id, t.im_id) in keep]
+    path.write_text(json.dumps(chosen))
+    return path
+
+
+def timed_rounds(run: dict, rounds: int) -> tuple[dict[str, dict], float]:
+    """``run``: {name: callable → stage dict} for two methods. A cache-building pass of each, then ``rounds``
+    alternating timed passes (1: one pass of each, in order). Returns each method's medians over its passes
+    and the median per-round ratio first / second of the median totals."""
+    names = list(run)
+    for name in names:
+        run[name]()  # per-object caches: model surfaces, FPFH, source clouds
+    passes: dict[str, list[dict]] = {n: [] for n in names}
+    ratios = []
+    for r in range(rounds):
+        for name in names if r % 2 == 0 else names[::-1]:
+            passes[name].append(run[name]())
+        ratios.append(passes[names[0]][-1]["total"] / passes[names[1]][-1]["total"])
+    rows = {
+        n: {k: float(np.median([p[k] for p in ps if k in p])) for k in {k for p in ps for k in p}}
+        for n, ps in passes.items()
+    }
+    return rows, float(np.median(ratios))
 
 
 def main() -> None:
@@ -70,6 +117,8 @@ def main() -> None:
     )
     ap.add_argument("--hypotheses", type=int, default=1, choices=(1, 24))
     ap.add_argument("--batch-size", type=int, default=16, help="instances per batched call")
+    ap.add_argument("--rounds", type=int, default=1, help="timed passes of each method, alternating")
+    ap.add_argument("--max-images", type=int, default=None, help="at most N evenly spaced images")
     args = ap.parse_args()
 
     import torch
@@ -79,24 +128,33 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         ckpt = args.checkpoint or paper_checkpoint(tmp)
+        targets = (
+            spaced_targets(ds, split, args.all, args.max_images, tmp / "targets.json")
+            if args.max_images
+            else None
+        )
         methods = {
             "ransac+icp": make_method("ransac+icp"),
             "dcp-mn+icp": make_method(
                 "dcp-mn+icp", checkpoint=ckpt, hypotheses=args.hypotheses, device="cpu"
             ),
         }
-        rows = {
-            name: timed_export(ds, split, m, tmp / f"{name}.csv", args.all, args.batch_size)
+        run = {
+            name: functools.partial(
+                timed_export, ds, split, m, tmp / f"{name}.csv", args.all, args.batch_size, targets
+            )
             for name, m in methods.items()
         }
+        rows, ratio = timed_rounds(run, max(1, args.rounds))
 
     stages = sorted({k for r in rows.values() for k in r if k not in ("n", "total", "wall/inst")})
     learned = "paper-size DCP-MN, random weights" if args.checkpoint is None else str(ckpt)
     precision = methods["dcp-mn+icp"].method.precision
+    rounds = f", {args.rounds} alternating rounds (medians)" if args.rounds > 1 else ""
     print(
-        f"{ds.name}/{split}: {rows['ransac+icp']['n']} instances; torch {torch.__version__}, "
+        f"{ds.name}/{split}: {rows['ransac+icp']['n']:.0f} instances; torch {torch.__version__}, "
         f"{torch.get_num_threads()} threads, {precision} transformer; learned: {learned}, "
-        f"hypotheses {args.hypotheses}"
+        f"hypotheses {args.hypotheses}{rounds}"
     )
     print("| method | " + " | ".join(stages) + " | total (median) | wall / instance |")
     print("|---" * (len(stages) + 3) + "|")
@@ -104,8 +162,9 @@ def main() -> None:
         cells = [f"{r[s]:.1f}" if s in r else "–" for s in stages]
         print(f"| {name} | " + " | ".join(cells) + f" | {r['total']:.1f} | {r['wall/inst']:.1f} |")
     a, b = rows["ransac+icp"], rows["dcp-mn+icp"]
+    per_round = f" (median of the rounds' ratios {ratio:.2f}×)" if args.rounds > 1 else ""
     print(
-        f"ratio ransac+icp / dcp-mn+icp: median total {a['total'] / b['total']:.2f}×, "
+        f"ratio ransac+icp / dcp-mn+icp: median total {a['total'] / b['total']:.2f}×{per_round}, "
         f"wall {a['wall/inst'] / b['wall/inst']:.2f}×"
     )
     print(f"median total ms: ransac+icp {a['total']:.1f}, dcp-mn+icp {b['total']:.1f}")

@@ -519,12 +519,24 @@ def targets_met(
             f"{bn.true_inliers:.2f} ({ratio}; target ≥ 2×) → {'met' if ok else 'NOT met'}"
         )
     a, b = timing.get("dcp-mn+icp"), timing.get("ransac+icp")
-    if a and b:
+    rounds = SPEED_LINE.search(speed.get(CPU_SPEED_TITLE, ""))
+    table_text = f"{a:.0f} vs {b:.0f} ms (ratio {a / b:.2f})" if a and b else None
+    if rounds:
+        ours, theirs = float(rounds["ours"]), float(rounds["theirs"])
+        seen = f"; in the YCB-V table, one pass each: {table_text}" if table_text else ""
         out.append(
-            f"- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) {a:.0f} ms vs "
-            f"RANSAC+ICP {b:.0f} ms (ratio {a / b:.2f}) → {'met' if a < b else 'NOT met'}"
+            f"- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) {ours:.0f} ms vs "
+            f"RANSAC+ICP {theirs:.0f} ms (ratio {ours / theirs:.2f}, medians of alternating rounds{seen}) → "
+            f"{'met' if ours < theirs else 'NOT met'}"
+        )
+    elif a and b:
+        out.append(
+            f"- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) vs RANSAC+ICP: "
+            f"{table_text} → {'met' if a < b else 'NOT met'}"
         )
     for title, text in speed.items():
+        if title == CPU_SPEED_TITLE:
+            continue
         m = SPEED_LINE.search(text)
         if m:
             ours, theirs = float(m["ours"]), float(m["theirs"])
@@ -553,6 +565,20 @@ EXTRA_SECTIONS = (
         ["--workers", "1", "--repeat", "2"],
     ),
 )
+
+
+CPU_SPEED_TITLE = "Speed: the `cpu` DCP-MN (24 hypotheses) vs RANSAC+ICP — YCB-V (alternating rounds)"
+
+
+def cpu_speed_args(checkpoint: Path, mode: Mode) -> list[str]:
+    """bench_speed.py's arguments for the target's timing: the benchmark's DCP-MN with 24 hypotheses and
+    RANSAC+ICP on the YCB-V frames of this mode, in alternating rounds (a slow spell of the shared machine
+    then falls on both, not on whichever method the table ran at that moment)."""
+    out = ["--root", "../shared/data/ycbv-real/ycbv", "--split", "train_real", "--all"]  # from ROOT
+    if mode.ycbv_images:
+        out += ["--max-images", str(mode.ycbv_images)]
+    rounds = "3" if mode.name == "full" else "2"
+    return [*out, "--checkpoint", str(checkpoint), "--hypotheses", "24", "--rounds", rounds]
 
 
 def _run_script(script: str, extra: list[str]) -> str:
@@ -587,10 +613,15 @@ def write_report(
     train_info: dict[str, dict],
     timing: dict[str, float | None],
     started: float,
+    checkpoints: dict[str, Path] | None = None,
 ) -> None:
-    extras = {title: _run_script(script, extra) for title, script, extra in EXTRA_SECTIONS}
+    sections = list(EXTRA_SECTIONS)
+    if checkpoints and "dcp-mn" in checkpoints and YCBV.is_dir():
+        args = cpu_speed_args(checkpoints["dcp-mn"], mode)
+        sections.insert(0, (CPU_SPEED_TITLE, "bench/bench_speed.py", args))
+    extras = {title: _run_script(script, extra) for title, script, extra in sections}
     total = time.perf_counter() - started  # the whole run, these sections included
-    speed = {title: text for title, text in extras.items() if title.startswith(SPEED_TITLE)}
+    speed = {t: text for t, text in extras.items() if t.startswith((SPEED_TITLE, CPU_SPEED_TITLE))}
     reading = "<!-- reading -->\n_(no reading yet)_\n<!-- /reading -->"
     if path.is_file():
         text = path.read_text()
@@ -671,7 +702,7 @@ def write_report(
             f"| {name} | {step} | {_f(wall / 60 if wall else None, 1)} | "
             f"{_f(cpu / 60 if cpu else None, 1)} | {_f(s.get('samples_per_s'), 1)} | {best} |"
         )
-    for title, script, extra in EXTRA_SECTIONS:
+    for title, script, extra in sections:
         parts += [
             "",
             f"## {title}",
@@ -766,7 +797,7 @@ def main(argv: list[str] | None = None) -> int:
         ("--quick", "--out", "work/BENCHMARKS.quick.md"): "make bench-quick",
     }
     cmd = make.get(tuple(argv)) or " ".join(["python -m bench.run", *argv])
-    write_report(args.out, cmd, mode, tables, ablation, subset_rows, train_info, timing, t0)
+    write_report(args.out, cmd, mode, tables, ablation, subset_rows, train_info, timing, t0, ckpts)
     log(f"wrote {args.out} in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 

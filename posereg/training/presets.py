@@ -28,8 +28,8 @@ synthetic pairs (bench/synth_pairs.py, train_synth.py, eval_synth.py; docs/EXPER
 10° (median 0.56°), the network alone over the hypotheses 42 % (median 11.5°), with 23.4 predicted / 15.1 true
 matches per pair; trained the same way, ``--norm batch`` gives 27 %, 7 % and 12.1 / 3.0. 1500 steps (the
 benchmark's budget for its networks other than DCP-MN/DCP-BN) give 35 %. On the harder test split of a
-``posereg prepare synth`` dataset (several objects, occluders, sensor noise) the 7000 steps give 78.5 % after
-ICP's verification of all 24 hypotheses (methods/refine.py), ``--norm batch`` 55.6 %.
+``posereg prepare synth`` dataset (several objects, occluders, sensor noise) the 7000 steps give 83.4 % after
+ICP's verification of all 24 hypotheses (methods/refine.py), ``--norm batch`` 65.9 %.
 """
 
 from __future__ import annotations
