@@ -17,9 +17,10 @@ from posereg.methods.refine import KEEP
 Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
 Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
 UseICP = Annotated[
-    bool, typer.Option("--icp", help="Verify and refine with ICP (coarse 80→20 mm, Open3D ICP 20→10 mm).")
+    bool,
+    typer.Option("--icp", help="Verify and refine with ICP (point-to-plane 40→20 mm, Open3D ICP at 10 mm)."),
 ]
-ICPMode = Annotated[str, typer.Option("--icp-mode", help="ICP objective: point | plane.")]
+ICPMode = Annotated[str, typer.Option("--icp-mode", help="The final Open3D ICP's objective: point | plane.")]
 ICPCandidates = Annotated[
     int,
     typer.Option(

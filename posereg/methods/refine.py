@@ -45,7 +45,7 @@ from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fi
 
 ICP_MODES = ("point", "plane")
 CANDIDATES = 24  # default poses verified: every rotation hypothesis of a learned method
-KEEP = 3  # default coarse poses refined with Open3D ICP
+KEEP = 3  # default coarse poses refined on every scene point (the best of them: Open3D ICP)
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
 COARSE_ITERATIONS = 6  # point-to-plane steps per coarse stage (at most)
