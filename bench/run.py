@@ -578,7 +578,9 @@ def cpu_speed_args(checkpoint: Path, mode: Mode) -> list[str]:
     if mode.ycbv_images:
         out += ["--max-images", str(mode.ycbv_images)]
     rounds = "3" if mode.name == "full" else "2"
-    return [*out, "--checkpoint", str(checkpoint), "--hypotheses", "24", "--rounds", rounds]
+    ckpt = Path(checkpoint).resolve()  # the script runs in ROOT
+    ckpt_arg = str(ckpt.relative_to(ROOT)) if ckpt.is_relative_to(ROOT) else str(ckpt)
+    return [*out, "--checkpoint", ckpt_arg, "--hypotheses", "24", "--rounds", rounds]
 
 
 def _run_script(script: str, extra: list[str]) -> str:
