@@ -96,6 +96,8 @@ NETWORKS = (  # the long runs first, so they start first
     Network("idam-fpfh", "idam-fpfh"),
 )
 CLASSICAL_ROWS = ("icp", "fgr+icp", "ransac+icp", "ppf+icp")
+# the learned +icp rows without their network: ICP from the same 24 rotation hypotheses, the same verification
+NO_NETWORK_ROW = "icp24+icp"
 LEARNED_ROWS = ("dcp-mn", "dcp-mn+icp", "idam-mn", "idam-mn+icp", "idam-fpfh", "idam-fpfh+icp")
 # Table 5 (Match Normalization) at the main budget; Table 4 (NLL vs SVD loss) at the other networks' budget
 ABLATION_ROWS = (
@@ -367,6 +369,8 @@ def run_method(
         if base in ckpts:
             icp = "point" if name.endswith("+icp") else None
             method = make_method(str(ckpts[base]), icp=icp, hypotheses=24, seed=seed)
+        elif name == NO_NETWORK_ROW:
+            method = make_method("icp+icp", hypotheses=24, seed=seed)
         else:
             method = make_method(name, seed=seed)
     except Exception as e:  # e.g. PPF without opencv-contrib
@@ -503,12 +507,23 @@ def targets_met(
             f"{'met' if ar(ours) > ar(best) else 'NOT met'} (best learned: {top.method} {_f(ar(top))})"
         )
 
+    def network_adds(where: str, by: dict[str, Row]) -> None:
+        ours, bare = by.get("dcp-mn+icp"), by.get(NO_NETWORK_ROW)
+        if ar(ours) is not None and ar(bare) is not None:
+            out.append(
+                f"- (not an issue target) {where}: DCP-MN+ICP AR {_f(ar(ours))} vs the same hypotheses and "
+                f"verification without the network ({NO_NETWORK_ROW}) {_f(ar(bare))} → the network "
+                f"{'adds' if ar(ours) > ar(bare) else 'does not add'} {_f(ar(ours) - ar(bare))}"
+            )
+
     for name, rows in tables.items():
         if "real" in name:
             versus(name, {r.method: r for r in rows}, list(CLASSICAL_ROWS))
     for ds in sorted({r.method.rsplit("(", 1)[-1].rstrip(")") for r in subset}):
         by = {r.method.rsplit(" (", 1)[0]: r for r in subset if r.method.endswith(f"({ds})")}
         versus(f"PPF subset of {ds}", by, ["ppf+icp"])
+    for name, rows in tables.items():
+        network_adds(name, {r.method: r for r in rows})
     by = {r.method: r for r in ablation}
     mn, bn = by.get("dcp-mn"), by.get("dcp-bn")
     if mn and bn and mn.true_inliers is not None and bn.true_inliers is not None:
@@ -642,8 +657,9 @@ def write_report(
         "recall of VSD / MSSD / MSPD and AR = their mean (`posereg evaluate`); predicted matches and true "
         f"inliers (< {INLIER_MM:.0f} mm after the GT pose) per instance for the learned methods; median wall "
         "time per instance (target cloud + network + ICP) on this machine. Learned rows use the best "
-        "checkpoint of the training below and 24 cube-group rotation hypotheses. Every row of a table runs "
-        "on the same target clouds.",
+        f"checkpoint of the training below and 24 cube-group rotation hypotheses; `{NO_NETWORK_ROW}` is ICP "
+        "from the same 24 hypotheses with the same verification and no network (what the network adds). "
+        "Every row of a table runs on the same target clouds.",
         "",
         "## Reading",
         "",
@@ -761,6 +777,7 @@ def main(argv: list[str] | None = None) -> int:
     timing: dict[str, float | None] = {}
     classical = {"icp", "fgr", "ransac", "ppf"}
     names = [n for n in (*CLASSICAL_ROWS, *LEARNED_ROWS) if n.removesuffix("+icp") in classical | set(ckpts)]
+    names.insert(names.index("ppf+icp") + 1, NO_NETWORK_ROW)
     sets = test_sets(work, synth, mode)
     for ts in sets:
         log(f"test set {ts.name}")

@@ -83,6 +83,26 @@ def test_icp_without_init_starts_from_the_centroid():
     assert errors(res0, R)[1] > 5.0
 
 
+def test_icp_from_every_rotation_hypothesis_reaches_a_far_pose(drill):
+    # 153° from the identity: one start falls into a wrong basin, one of the 24 cube-group starts does not
+    R = euler_zyx(2.0, 1.0, -2.5)
+    Y = view(drill, R)
+    single = ICPMethod().register(drill, Y)
+    assert errors(single, R)[0] > 30.0
+    multi = make_method("icp", hypotheses=24)
+    assert isinstance(multi, ICPMethod) and len(multi.rotations) == 24
+    res = multi.register(drill, Y)
+    assert_rigid(res)
+    assert res.candidates.shape == (24, 4, 4)
+    np.testing.assert_allclose(res.candidates[0], res.transformation)  # the best-fitting one first
+    rot, trans = errors(res, R)
+    assert rot < 3.0 and trans < 5.0, (rot, trans)
+    # refinement verifies all 24 and finishes the right one
+    fine = make_method("icp+icp", hypotheses=24).register(drill, Y)
+    rot, trans = errors(fine, R)
+    assert rot < 1.0 and trans < 2.0, (rot, trans)
+
+
 def test_ransac_from_no_init_then_icp_recovers_pose(drill):
     R = euler_zyx(2.0, 1.0, -2.5)  # a large rotation: 153° from the identity
     Y = view(drill, R)
@@ -230,7 +250,9 @@ def test_registry_rejects_bad_requests(tmp_path):
     with pytest.raises(PoseregError, match=f"{missing}: checkpoint not found"):
         make_method("dcp-mn", checkpoint=missing)
     with pytest.raises(PoseregError, match="apply only to learned methods"):
-        make_method("icp", hypotheses=24)
+        make_method("ransac", hypotheses=24)
+    with pytest.raises(PoseregError, match="hypotheses must be one of"):
+        make_method("icp", hypotheses=12)
     with pytest.raises(PoseregError, match="--icp must be one of"):
         make_method("icp", icp="sideways")
     with pytest.raises(PoseregError, match="--icp-candidates must be >= 1, got 0"):

@@ -30,7 +30,7 @@ ICPCandidates = Annotated[
     ),
 ]
 Hypotheses = Annotated[
-    int | None, typer.Option("--hypotheses", help="Learned methods: 1 or 24 rotation hypotheses.")
+    int | None, typer.Option("--hypotheses", help="Learned methods and icp: 1 or 24 rotation hypotheses.")
 ]
 Device = Annotated[str, typer.Option("--device", help="Learned methods: auto | cpu | cuda.")]
 Precision = Annotated[

@@ -16,6 +16,18 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
+from posereg.geometry.transforms import cube_group
+
+HYPOTHESES = (1, 24)  # rotation hypotheses a method may start from
+
+
+def hypothesis_rotations(n: int) -> np.ndarray:
+    """(n, 3, 3): the identity for 1, the cube group for 24 (every rotation lies within 62.8° of one)."""
+    if n == 1:
+        return np.eye(3)[None]
+    if n == 24:
+        return cube_group()
+    raise PoseregError(f"hypotheses must be one of {HYPOTHESES}, got {n}")
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,14 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View, hypothesis_rotations
 
 _REG = o3d.pipelines.registration
+ALIGN_ITERATIONS = 6  # point-to-plane steps per stage of the multi-start form (at most)
+ALIGN_POINTS = 128  # scene points it aligns (all starts together; the ranking uses every point)
+# its distances × diameter: the starts are placed already, so it begins nearer than the single start's
+# (0.25, 0.1, 0.05), which pulled rotated starts into wrong basins (YCB-V +icp AR 0.684 vs 0.690)
+STARTS_SCHEDULE_REL = (0.2, 0.1)
 
 
 @dataclass(frozen=True)
@@ -214,10 +219,14 @@ def centroid_init(
 
 
 class ICPMethod(RegistrationMethod):
-    """Point-to-point ICP from the given init, else from the centroid init, coarse to fine.
+    """ICP from the given init, else from the centroid init (or from 24 rotations of it), coarse to fine.
 
     The schedule shrinks the correspondence distance from ``schedule_rel[0]``·diameter; the last
-    stage's Open3D fitness is the score.
+    stage's fitness is the score. With ``hypotheses=24`` the model is also turned by each cube-group
+    rotation about its centre at the centroid init, every start is aligned at once by point-to-plane steps
+    (:func:`~posereg.methods.verify.align_batch`, voxel-table lookups) and all 24 poses come back as
+    ``candidates``, best fitness first: the rotation hypotheses of the learned methods without a network,
+    what their ``+icp`` rows owe to the hypotheses and the verification alone (BENCHMARKS.md).
     """
 
     name = "icp"
@@ -229,12 +238,14 @@ class ICPMethod(RegistrationMethod):
         max_iterations: int = 30,
         depth_offset_rel: float = 0.2,
         surface: SurfaceParams = SurfaceParams(),
+        hypotheses: int = 1,
     ):
         self.schedule_rel = tuple(schedule_rel)
         self.depth_offset_rel = depth_offset_rel
         self.mode = mode
         self.max_iterations = max_iterations
         self.surfaces = SurfaceCache(surface)
+        self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
 
     def register(
         self,
@@ -247,19 +258,15 @@ class ICPMethod(RegistrationMethod):
         surface = self.surfaces.get(model)
         scene, idx = scene_cloud(target)
         t1 = time.perf_counter()
+        distances = tuple(r * model.diameter for r in self.schedule_rel)
+        if init is None and len(self.rotations) > 1:
+            return self._register_starts(model, surface, np.asarray(scene.points), t1 - t0)
         T0 = (
             centroid_init(model, surface, target, self.depth_offset_rel)
             if init is None
             else np.asarray(init, np.float64)
         )
-        T, res = run_icp(
-            scene,
-            surface,
-            T0,
-            tuple(r * model.diameter for r in self.schedule_rel),
-            self.mode,
-            self.max_iterations,
-        )
+        T, res = run_icp(scene, surface, T0, distances, self.mode, self.max_iterations)
         t2 = time.perf_counter()
         return RegistrationResult(
             R=T[:3, :3].copy(),
@@ -268,4 +275,38 @@ class ICPMethod(RegistrationMethod):
             matches=None,
             fitness=float(res.fitness),
             timings={"model": t1 - t0, "register": t2 - t1},
+        )
+
+    def _register_starts(
+        self,
+        model: ObjectModel,
+        surface: o3d.geometry.PointCloud,
+        points: np.ndarray,
+        model_s: float,
+    ) -> RegistrationResult:
+        """Every rotation hypothesis about the model centre, at the centroid init, aligned together."""
+        from posereg.methods.verify import align_batch, surface_fitness
+
+        t1 = time.perf_counter()
+        init = centroid_init(model, surface, points, self.depth_offset_rel)  # (4, 4) identity rotation
+        centre = np.asarray(surface.points).mean(0)  # (3,) lands on init's translation + centre
+        starts = np.tile(np.eye(4), (len(self.rotations), 1, 1))  # (H, 4, 4)
+        starts[:, :3, :3] = self.rotations
+        starts[:, :3, 3] = init[:3, 3] + centre - self.rotations @ centre
+        normals = np.asarray(surface.normals)  # (S, 3)
+        distances = tuple(r * model.diameter for r in STARTS_SCHEDULE_REL)
+        grid = self.surfaces.grid(model, max(distances))
+        sub = points[np.random.default_rng(0).permutation(len(points))[:ALIGN_POINTS]]  # (≤128, 3)
+        poses = align_batch(grid, normals, sub, starts, distances, ALIGN_ITERATIONS)  # (H, 4, 4)
+        fit = surface_fitness(self.surfaces.index(model), points, poses, distances[-1])[0]  # (H,)
+        order = np.argsort(-fit, kind="stable")  # best first; ties keep the hypothesis order
+        best = poses[order[0]]
+        return RegistrationResult(
+            R=best[:3, :3].copy(),
+            t=best[:3, 3].copy(),
+            score=float(fit[order[0]]),
+            matches=None,
+            fitness=float(fit[order[0]]),
+            timings={"model": model_s, "register": time.perf_counter() - t1},
+            candidates=poses[order],
         )

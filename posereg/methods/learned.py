@@ -34,23 +34,11 @@ import torch
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, source_cloud
-from posereg.geometry.transforms import cube_group
-from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View, hypothesis_rotations
 from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.training.checkpoint import load_checkpoint
 from posereg.training.trainer import resolve_device
 from posereg.units import M_PER_MM, MM_PER_M
-
-HYPOTHESES = (1, 24)
-
-
-def hypothesis_rotations(n: int) -> np.ndarray:
-    """(n, 3, 3): the identity for 1, the cube group for 24."""
-    if n == 1:
-        return np.eye(3)[None]
-    if n == 24:
-        return cube_group()
-    raise PoseregError(f"hypotheses must be one of {HYPOTHESES}, got {n}")
 
 
 def fitness(source: torch.Tensor, target: torch.Tensor, R: torch.Tensor, t: torch.Tensor, tau: torch.Tensor):

@@ -18,11 +18,11 @@ METHODS = (*LEARNED, *CLASSICAL)
 ICP_SUFFIX = "+icp"
 
 
-def _classical(name: str, seed: int) -> RegistrationMethod:
+def _classical(name: str, seed: int, hypotheses: int | None = None) -> RegistrationMethod:
     if name == "icp":
         from posereg.methods.icp import ICPMethod
 
-        return ICPMethod()
+        return ICPMethod(hypotheses=hypotheses or 1)
     if name == "fgr":
         from posereg.methods.fgr import FGRMethod
 
@@ -69,7 +69,8 @@ def make_method(
     name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
     checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
     method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: all 24
-    rotation hypotheses). opts: learned-method options (hypotheses, batch_size, threads, precision).
+    rotation hypotheses). opts: learned-method options (hypotheses, batch_size, threads, precision);
+    ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
     """
     base = name[: -len(ICP_SUFFIX)] if name.endswith(ICP_SUFFIX) else name
     if name.endswith(ICP_SUFFIX):
@@ -82,13 +83,14 @@ def make_method(
     if base in LEARNED:
         method = _learned(base, checkpoint, device, seed, opts)
     elif base in CLASSICAL:
+        hypotheses = opts.pop("hypotheses", None) if base == "icp" else None  # ICP from every hypothesis
         if opts:
             raise PoseregError(
                 f"option(s) {', '.join(sorted(opts))} apply only to learned methods, not {base}"
             )
         if checkpoint is not None:
             raise PoseregError(f"method {base} takes no checkpoint")
-        method = _classical(base, seed)
+        method = _classical(base, seed, hypotheses)
     elif base.endswith(".pt") or Path(base).is_file():
         method = _learned("checkpoint", base, device, seed, opts)
     else:
