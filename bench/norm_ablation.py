@@ -26,7 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--root", type=Path, required=True, help="BOP dataset (prepare synth --out)")
     ap.add_argument("--dataset", default="synth")
     ap.add_argument("--split", default="test")
-    ap.add_argument("--checkpoint", action="append", required=True, help="NAME=PATH (repeat)")
+    ap.add_argument("--checkpoint", action="append", default=[], help="NAME=PATH (repeat)")
     ap.add_argument("--baseline", action="append", default=[], help="a classical row too, e.g. ransac+icp")
     ap.add_argument("--max-images", type=int, default=None, help="at most N test images, evenly spread")
     ap.add_argument("--work", type=Path, default=Path("work/norm_ablation"))

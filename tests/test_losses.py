@@ -47,7 +47,7 @@ def test_svd_loss_zero_for_the_true_assignment_and_differentiable():
     R_e, t_e = soft_pose(logits, x, y)
     assert torch.allclose(R_e, R, atol=1e-6) and torch.allclose(t_e, t, atol=1e-6)
     loss = svd_loss(logits, x, y, R, t)
-    assert float(loss) < 1e-10
+    assert float(loss.detach()) < 1e-10
     wrong = torch.full((1, 11, 11), -30.0, dtype=torch.float64)
     wrong[0, torch.arange(10), torch.arange(10).roll(3)] = 0.0  # a wrong permutation
     assert float(svd_loss(wrong, x, y, R, t)) > 1e-2

@@ -82,11 +82,16 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
         assert (err < 1e-4) == want_exact
         if want_exact:
             assert r.fitness == 1.0 and np.linalg.norm(r.t - t_gt) < 0.05 * obj.diameter
-            # every hypothesis comes back as a candidate, the kept pose first, then the others
-            assert r.candidates.shape == (24, 4, 4)
+            # every hypothesis's pose comes back as a candidate, the kept pose first, then the others; then
+            # the 24 hypotheses themselves, centroid on centroid (here: what the network returned)
+            assert r.candidates.shape == (48, 4, 4)
             np.testing.assert_allclose(r.candidates[0], r.transformation)
-            errs = [rotation_error_deg(T[:3, :3], R_gt) for T in r.candidates]
+            errs = [rotation_error_deg(T[:3, :3], R_gt) for T in r.candidates[:24]]
             assert errs[0] < 1e-4 and min(errs[1:]) >= 89.0  # the others are other cube rotations
+            np.testing.assert_allclose(r.candidates[24:, :3, :3], cube_group(), atol=1e-12)
+            centre = x.mean(0)
+            moved = r.candidates[24:, :3, :3] @ centre + r.candidates[24:, :3, 3]  # (24, 3)
+            np.testing.assert_allclose(moved, np.broadcast_to(y.mean(0), moved.shape), atol=1e-6)
 
 
 def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):

@@ -25,8 +25,9 @@ ICPCandidates = Annotated[
     int,
     typer.Option(
         "--icp-candidates",
-        help="With --icp: align the method's K best-ranked poses (learned: rotation hypotheses, PPF: pose "
-        f"clusters) coarsely, refine the best {KEEP} with ICP, keep the closest fit.",
+        help="With --icp: align the method's K best-ranked poses (learned: the network's pose from each "
+        "rotation hypothesis, then the hypotheses; PPF: pose clusters) coarsely, refine the best "
+        f"{KEEP} with ICP, keep the closest fit.",
     ),
 ]
 Hypotheses = Annotated[

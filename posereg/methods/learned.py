@@ -9,8 +9,11 @@ network trained on a limited relative-rotation range (the ``cpu`` preset) covers
 the one with the highest *fitness* — the fraction of target points with a transformed source point within
 ``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
 ties broken by the network's confidence; every hypothesis's pose comes back, in that order, as the result's
-``candidates`` (ICP refinement can verify the first few: :mod:`posereg.methods.refine`). ``init`` (a 4×4
-pose), when given, replaces the hypotheses by its rotation.
+``candidates``, followed by the hypotheses themselves (G_h, source centroid on target centroid), which ICP
+refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
+lose it then (real YCB-V, `cpu` DCP-MN + ICP: AR 0.675 → 0.698; the bare hypotheses alone, ``icp
+--hypotheses 24`` + ICP, 0.70: docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
+hypotheses by its rotation.
 
 CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default: torch's, one
 per core). Every op of a pair is small (a 3 MB score map), so on cores shared with other work each OpenMP
@@ -184,9 +187,14 @@ class LearnedMethod(RegistrationMethod):
             ranked.sort(key=lambda r: r[0], reverse=True)  # best (fitness, confidence) first; stable on ties
             (fit_p, conf_p), R, t, matches = ranked[0]
             matches = matches.cpu().numpy()
-            candidates = np.tile(np.eye(4), (len(ranked), 1, 1))  # (H, 4, 4)
-            candidates[:, :3, :3] = [r[1] for r in ranked]
-            candidates[:, :3, 3] = [r[2] for r in ranked]
+            candidates = np.tile(np.eye(4), (2 * len(ranked), 1, 1))  # (2H, 4, 4)
+            candidates[: len(ranked), :3, :3] = [r[1] for r in ranked]
+            candidates[: len(ranked), :3, 3] = [r[2] for r in ranked]
+            # then the hypotheses themselves, centroid on centroid: what the network started from
+            rots = self.rotations if inits[p] is None else np.asarray(inits[p])[None, :3, :3]  # (H, 3, 3)
+            centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
+            candidates[len(ranked) :, :3, :3] = rots
+            candidates[len(ranked) :, :3, 3] = np.asarray(targets[p], np.float64).mean(0) - rots @ centre
             matches = (
                 (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
                 .astype(np.int64)

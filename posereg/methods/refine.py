@@ -3,7 +3,8 @@
 ``Refined(method)`` runs the method, then verifies and refines its poses against the model:
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
-   (the learned methods return one per rotation hypothesis, PPF its pose clusters; others one pose) get
+   (the learned methods return one per rotation hypothesis and then the hypotheses themselves, PPF its
+   pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others one pose) get
    point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
    a voxel grid, :class:`~posereg.methods.icp.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
    each).
@@ -44,7 +45,7 @@ from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, ru
 from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
-CANDIDATES = 24  # default poses verified: every rotation hypothesis of a learned method
+CANDIDATES = 48  # default poses verified: a learned method's 24 network poses and the 24 hypotheses
 KEEP = 3  # default coarse poses refined on every scene point (the best of them: Open3D ICP)
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
