@@ -258,6 +258,8 @@ def test_registry_rejects_bad_requests(tmp_path):
     with pytest.raises(PoseregError, match="--icp-candidates must be >= 1, got 0"):
         make_method("ransac+icp", icp_candidates=0)
     assert make_method("ransac+icp", icp_candidates=5).candidates == 5
+    assert make_method("ransac+icp").candidates == 24  # the base default (PPF: its first 24 pose clusters)
+    assert make_method("icp+icp", hypotheses=24).candidates == 24
 
 
 def _ppf_available() -> bool:

@@ -84,7 +84,7 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
             assert r.fitness == 1.0 and np.linalg.norm(r.t - t_gt) < 0.05 * obj.diameter
             # every hypothesis's pose comes back as a candidate, the kept pose first, then the others; then
             # the 24 hypotheses themselves, centroid on centroid (here: what the network returned)
-            assert r.candidates.shape == (48, 4, 4)
+            assert r.candidates.shape == (48, 4, 4) and lm.default_candidates == 48
             np.testing.assert_allclose(r.candidates[0], r.transformation)
             errs = [rotation_error_deg(T[:3, :3], R_gt) for T in r.candidates[:24]]
             assert errs[0] < 1e-4 and min(errs[1:]) >= 89.0  # the others are other cube rotations

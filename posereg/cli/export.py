@@ -26,7 +26,6 @@ from rich.table import Table
 
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
-from posereg.methods.refine import CANDIDATES
 
 
 def _reason_kind(reason: str) -> str:
@@ -57,7 +56,7 @@ def bop_export(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_mode: mo.ICPMode = "point",
-    icp_candidates: mo.ICPCandidates = CANDIDATES,
+    icp_candidates: mo.ICPCandidates = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",

@@ -22,12 +22,12 @@ UseICP = Annotated[
 ]
 ICPMode = Annotated[str, typer.Option("--icp-mode", help="The final Open3D ICP's objective: point | plane.")]
 ICPCandidates = Annotated[
-    int,
+    int | None,
     typer.Option(
         "--icp-candidates",
-        help="With --icp: align the method's K best-ranked poses (learned: the network's pose from each "
-        "rotation hypothesis, then the hypotheses; PPF: pose clusters) coarsely, refine the best "
-        f"{KEEP} with ICP, keep the closest fit.",
+        help="With --icp: align the method's K best-ranked poses coarsely, refine the best "
+        f"{KEEP} with ICP, keep the closest fit (default: a learned method's pose from each rotation "
+        "hypothesis, then the hypotheses: 48; icp: its 24 starts; PPF: its first 24 pose clusters).",
     ),
 ]
 Hypotheses = Annotated[
@@ -54,7 +54,7 @@ class MethodOptions:
     checkpoint: Path | None
     icp: bool
     icp_mode: str
-    icp_candidates: int
+    icp_candidates: int | None
     hypotheses: int | None
     device: str
     precision: str

@@ -20,7 +20,6 @@ from posereg.cli.app import app, console
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import write_json
 from posereg.geometry.clouds import CloudParams
-from posereg.methods.refine import CANDIDATES
 
 
 def parse_camera(K: str | None, camera: str | None) -> Camera:
@@ -104,7 +103,7 @@ def register(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_mode: mo.ICPMode = "point",
-    icp_candidates: mo.ICPCandidates = CANDIDATES,
+    icp_candidates: mo.ICPCandidates = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",

@@ -75,6 +75,9 @@ class RegistrationMethod(ABC):
     """Base class: implement :meth:`register`; override :meth:`register_batch` to batch."""
 
     name: str = "method"
+    # how many of its ranked candidates ``+icp`` verifies unless told (methods/refine.py): PPF's first 24
+    # pose clusters; learned methods and ``icp --hypotheses 24`` set their own
+    default_candidates: int = 24
 
     @abstractmethod
     def register(

@@ -246,6 +246,7 @@ class ICPMethod(RegistrationMethod):
         self.max_iterations = max_iterations
         self.surfaces = SurfaceCache(surface)
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
+        self.default_candidates = len(self.rotations)
 
     def register(
         self,

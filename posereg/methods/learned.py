@@ -103,6 +103,7 @@ class LearnedMethod(RegistrationMethod):
         self.precision = resolve_precision(precision, self.device)
         set_inference_precision(self.model, self.precision)
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
+        self.default_candidates = 2 * len(self.rotations)  # the network's poses, then the hypotheses
         self.batch_size = max(1, int(batch_size))
         self.seed = int(seed)
         if threads is not None and threads < 1:

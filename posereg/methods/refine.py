@@ -3,6 +3,7 @@
 ``Refined(method)`` runs the method, then verifies and refines its poses against the model:
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
+   (default: its ``default_candidates``)
    (the learned methods return one per rotation hypothesis and then the hypotheses themselves, PPF its
    pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others one pose) get
    point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
@@ -45,7 +46,6 @@ from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, ru
 from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
-CANDIDATES = 48  # default poses verified: a learned method's 24 network poses and the 24 hypotheses
 KEEP = 3  # default coarse poses refined on every scene point (the best of them: Open3D ICP)
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
@@ -68,11 +68,12 @@ class Refined(RegistrationMethod):
         max_distance_mm: float = 20.0,
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
-        candidates: int = CANDIDATES,
+        candidates: int | None = None,
         keep: int = KEEP,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
+        candidates = method.default_candidates if candidates is None else candidates
         if candidates < 1 or keep < 1:
             raise ValueError(f"candidates and keep must be at least 1, got {candidates}, {keep}")
         self.candidates = int(candidates)

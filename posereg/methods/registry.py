@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posereg.errors import PoseregError, input_error
 from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import CANDIDATES, ICP_MODES, Refined
+from posereg.methods.refine import ICP_MODES, Refined
 
 CLASSICAL = ("icp", "fgr", "ransac", "ppf")
 LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
@@ -61,15 +61,16 @@ def make_method(
     icp: str | None = None,
     device: str = "auto",
     seed: int = 0,
-    icp_candidates: int = CANDIDATES,
+    icp_candidates: int | None = None,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally ICP-refined.
 
     name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
     checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
-    method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: all 24
-    rotation hypotheses). opts: learned-method options (hypotheses, batch_size, threads, precision);
+    method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: the
+    method's ``default_candidates``, e.g. a learned method's 24 network poses and its 24 hypotheses).
+    opts: learned-method options (hypotheses, batch_size, threads, precision);
     ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
     """
     base = name[: -len(ICP_SUFFIX)] if name.endswith(ICP_SUFFIX) else name
@@ -77,7 +78,7 @@ def make_method(
         icp = icp or "point"
     if icp is not None and icp not in ICP_MODES:
         raise PoseregError(f"--icp must be one of {', '.join(ICP_MODES)}, got {icp!r}")
-    if icp_candidates < 1:
+    if icp_candidates is not None and icp_candidates < 1:
         raise PoseregError(f"--icp-candidates must be >= 1, got {icp_candidates}")
     opts = {k: v for k, v in opts.items() if v is not None}
     if base in LEARNED:
