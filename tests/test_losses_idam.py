@@ -79,7 +79,7 @@ def test_idam_loss_sums_iterations_and_rewards_the_true_match():
     w = [torch.zeros(B, K, requires_grad=True) for _ in range(3)]
     loss, parts = idam_loss(output(s, w), labels)
     assert abs(parts["match"] - 3 * math.log(3)) < 1e-6  # uniform rows, three iterations
-    assert abs(float(loss) - (parts["match"] + parts["weight"] + parts["significance"])) < 1e-6
+    assert abs(float(loss.detach()) - (parts["match"] + parts["weight"] + parts["significance"])) < 1e-6
     loss.backward()
     for si in s:
         diag = torch.diagonal(si.grad[0])

@@ -99,8 +99,14 @@ def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):
     seen = []
     real = lm.model.predict
     monkeypatch.setattr(lm.model, "predict", lambda s, t: seen.append(len(s)) or real(s, t))
-    lm.register(obj, _target(obj, np.eye(3), np.zeros(3)), init=np.eye(4))
+    init = np.eye(4)
+    init[:3, 3] = [5.0, -3.0, 800.0]
+    r = lm.register(obj, _target(obj, np.eye(3), np.zeros(3)), init=init)
     assert seen == [1]
+    # the network's pose from the init, then the init itself, for the verification
+    assert r.candidates.shape == (2, 4, 4)
+    np.testing.assert_allclose(r.candidates[0], r.transformation)
+    np.testing.assert_allclose(r.candidates[1], init)
 
 
 def test_bad_checkpoints_and_values(ckpt, tmp_path):

@@ -191,11 +191,14 @@ class LearnedMethod(RegistrationMethod):
             candidates = np.tile(np.eye(4), (2 * len(ranked), 1, 1))  # (2H, 4, 4)
             candidates[: len(ranked), :3, :3] = [r[1] for r in ranked]
             candidates[: len(ranked), :3, 3] = [r[2] for r in ranked]
-            # then the hypotheses themselves, centroid on centroid: what the network started from
-            rots = self.rotations if inits[p] is None else np.asarray(inits[p])[None, :3, :3]  # (H, 3, 3)
-            centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
-            candidates[len(ranked) :, :3, :3] = rots
-            candidates[len(ranked) :, :3, 3] = np.asarray(targets[p], np.float64).mean(0) - rots @ centre
+            # then what the network started from: the hypotheses, centroid on centroid, or the given init
+            if inits[p] is None:
+                centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
+                candidates[len(ranked) :, :3, :3] = self.rotations
+                y_mean = np.asarray(targets[p], np.float64).mean(0)
+                candidates[len(ranked) :, :3, 3] = y_mean - self.rotations @ centre
+            else:
+                candidates[len(ranked) :] = np.asarray(inits[p], np.float64)
             matches = (
                 (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
                 .astype(np.int64)

@@ -3,9 +3,9 @@
 ``Refined(method)`` runs the method, then verifies and refines its poses against the model:
 
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
-   (default: its ``default_candidates``)
-   (the learned methods return one per rotation hypothesis and then the hypotheses themselves, PPF its
-   pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others one pose) get
+   (default: its ``default_candidates``; the learned methods return one per rotation hypothesis and then
+   the hypotheses themselves, PPF its pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others
+   one pose) get
    point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
    a voxel grid, :class:`~posereg.methods.icp.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
    each).

@@ -87,7 +87,8 @@ def make_method(
         hypotheses = opts.pop("hypotheses", None) if base == "icp" else None  # ICP from every hypothesis
         if opts:
             raise PoseregError(
-                f"option(s) {', '.join(sorted(opts))} apply only to learned methods, not {base}"
+                f"option(s) {', '.join(sorted(opts))} apply only to learned methods (hypotheses: also to "
+                f"icp), not {base}"
             )
         if checkpoint is not None:
             raise PoseregError(f"method {base} takes no checkpoint")
