@@ -203,6 +203,31 @@ def test_refine_verifies_ranked_candidates(drill):
         Refined(Ranked(flip), candidates=0)
 
 
+def test_refine_aligns_near_duplicate_candidates_once(drill, monkeypatch):
+    import posereg.methods.refine as refine
+
+    R = euler_zyx(-1.0, 0.5, 0.8)
+    near = perturbed(R, T_GT, 6.0, 10.0)
+    twin = perturbed(R, T_GT, 7.0, 10.5)  # 1° and 0.5 mm from `near`: the same basin
+    flip = perturbed(axis_angle([0.0, 0.0, 1.0], np.pi) @ R, T_GT, 0.0, 0.0)
+    starts = []
+    real = refine.align_batch
+    monkeypatch.setattr(
+        refine, "align_batch", lambda s, n, p, st, *a: starts.append(len(st)) or real(s, n, p, st, *a)
+    )
+
+    class Ranked(FixedPose):
+        def register(self, model, target, init=None, view=None):
+            res = super().register(model, target, init)
+            res.candidates = np.stack([near, twin, flip])  # (3, 4, 4)
+            return res
+
+    res = Refined(Ranked(near), candidates=3).register(drill, view(drill, R))
+    assert starts[0] == 2  # the coarse stage aligned `near` and `flip`, not the twin
+    rot, trans = errors(res, R)
+    assert rot < 1.5 and trans < 3.0, (rot, trans)
+
+
 def test_refine_keeps_batches_batched(drill):
     R = euler_zyx(-1.0, 0.5, 0.8)
     Y = view(drill, R)

@@ -5,7 +5,7 @@
 1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
    (default: its ``default_candidates``; the learned methods return one per rotation hypothesis and then
    the hypotheses themselves, PPF its pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others
-   one pose) get
+   one pose), near-duplicates (< 5°, < 5 % of the diameter from a better-ranked one) dropped, get
    point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
    a voxel grid, :class:`~posereg.methods.icp.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
    each).
@@ -100,6 +100,7 @@ class Refined(RegistrationMethod):
         starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
+            starts = starts[distinct(starts, model.diameter)]  # near-duplicates align alike: once, the first
         d = self.max_distance_mm
         surface = self.surfaces.get(model)
         normals = np.asarray(surface.normals)  # (S, 3) unit normals of the dense samples
