@@ -11,7 +11,7 @@ the one with the highest *fitness* — the fraction of target points with a tran
 ties broken by the network's confidence; every hypothesis's pose comes back, in that order, as the result's
 ``candidates``, followed by the hypotheses themselves (G_h, source centroid on target centroid), which ICP
 refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
-lose it then (real YCB-V, `cpu` DCP-MN + ICP: AR 0.675 → 0.702; the bare hypotheses alone, ``icp
+lose it then (real YCB-V, `cpu` DCP-MN + ICP: AR 0.675 → 0.70; the bare hypotheses alone, ``icp
 --hypotheses 24`` + ICP, 0.68: docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
 hypotheses by its rotation.
 
