@@ -30,6 +30,15 @@ def hypothesis_rotations(n: int) -> np.ndarray:
     raise PoseregError(f"hypotheses must be one of {HYPOTHESES}, got {n}")
 
 
+def hypothesis_starts(rotations: np.ndarray, centre: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Model→camera poses (H, 4, 4) turning the model by each rotation (H, 3, 3) about its point ``centre``
+    (3,) (model frame, mm) and putting that point ``at`` (3,) (camera frame, mm): where ICP starts."""
+    starts = np.tile(np.eye(4), (len(rotations), 1, 1))  # (H, 4, 4)
+    starts[:, :3, :3] = rotations
+    starts[:, :3, 3] = np.asarray(at, np.float64) - rotations @ np.asarray(centre, np.float64)
+    return starts
+
+
 @dataclass(frozen=True)
 class View:
     """The depth image a target cloud was cut from. The cloud holds only the mask's pixels; the view lets a

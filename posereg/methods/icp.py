@@ -15,7 +15,13 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.base import RegistrationMethod, RegistrationResult, View, hypothesis_rotations
+from posereg.methods.base import (
+    RegistrationMethod,
+    RegistrationResult,
+    View,
+    hypothesis_rotations,
+    hypothesis_starts,
+)
 
 _REG = o3d.pipelines.registration
 ALIGN_ITERATIONS = 6  # point-to-plane steps per stage of the multi-start form (at most)
@@ -259,9 +265,9 @@ class ICPMethod(RegistrationMethod):
         surface = self.surfaces.get(model)
         scene, idx = scene_cloud(target)
         t1 = time.perf_counter()
-        distances = tuple(r * model.diameter for r in self.schedule_rel)
         if init is None and len(self.rotations) > 1:
             return self._register_starts(model, surface, np.asarray(scene.points), t1 - t0)
+        distances = tuple(r * model.diameter for r in self.schedule_rel)
         T0 = (
             centroid_init(model, surface, target, self.depth_offset_rel)
             if init is None
@@ -286,14 +292,12 @@ class ICPMethod(RegistrationMethod):
         model_s: float,
     ) -> RegistrationResult:
         """Every rotation hypothesis about the model centre, at the centroid init, aligned together."""
-        from posereg.methods.verify import align_batch, surface_fitness
+        from posereg.methods.verify import align_batch, surface_fitness  # verify imports this module
 
         t1 = time.perf_counter()
         init = centroid_init(model, surface, points, self.depth_offset_rel)  # (4, 4) identity rotation
-        centre = np.asarray(surface.points).mean(0)  # (3,) lands on init's translation + centre
-        starts = np.tile(np.eye(4), (len(self.rotations), 1, 1))  # (H, 4, 4)
-        starts[:, :3, :3] = self.rotations
-        starts[:, :3, 3] = init[:3, 3] + centre - self.rotations @ centre
+        centre = np.asarray(surface.points).mean(0)  # (3,) model frame; init puts it at init_t + centre
+        starts = hypothesis_starts(self.rotations, centre, init[:3, 3] + centre)  # (H, 4, 4)
         normals = np.asarray(surface.normals)  # (S, 3)
         distances = tuple(r * model.diameter for r in STARTS_SCHEDULE_REL)
         grid = self.surfaces.grid(model, max(distances))

@@ -37,7 +37,13 @@ import torch
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, source_cloud
-from posereg.methods.base import RegistrationMethod, RegistrationResult, View, hypothesis_rotations
+from posereg.methods.base import (
+    RegistrationMethod,
+    RegistrationResult,
+    View,
+    hypothesis_rotations,
+    hypothesis_starts,
+)
 from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.training.checkpoint import load_checkpoint
 from posereg.training.trainer import resolve_device
@@ -194,9 +200,8 @@ class LearnedMethod(RegistrationMethod):
             # then what the network started from: the hypotheses, centroid on centroid, or the given init
             if inits[p] is None:
                 centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
-                candidates[len(ranked) :, :3, :3] = self.rotations
-                y_mean = np.asarray(targets[p], np.float64).mean(0)
-                candidates[len(ranked) :, :3, 3] = y_mean - self.rotations @ centre
+                y_mean = np.asarray(targets[p], np.float64).mean(0)  # (3,) mm, camera frame
+                candidates[len(ranked) :] = hypothesis_starts(self.rotations, centre, y_mean)
             else:
                 candidates[len(ranked) :] = np.asarray(inits[p], np.float64)
             matches = (
