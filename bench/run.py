@@ -37,7 +37,10 @@ import torch
 
 from posereg.bop import BopDataset, Estimate, read_results
 from posereg.bop.io import read_models_info, write_json
+from posereg.errors import PoseregError
 from posereg.fsutil import atomic_write
+from posereg.metrics import Scores
+from posereg.metrics.bootstrap import ar_difference
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = ROOT.parent / "shared" / "data"
@@ -340,6 +343,7 @@ class Row:
     true_inliers: float | None = None
     failures: int = 0
     subset: str = ""
+    scores: Scores | None = field(default=None, repr=False, compare=False)  # for the paired intervals
 
 
 def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) -> Path | None:
@@ -401,7 +405,7 @@ def run_method(
     ests: list[Estimate] = read_results(csv) if csv.is_file() else []
     scores = evaluate(ests, ts.dataset, ts.split, targets=targets, method=name)
     ms = report.median_ms().get("total")
-    row = Row(name, scores.overall, scores.n_targets, ms, failures=len(report.failures))
+    row = Row(name, scores.overall, scores.n_targets, ms, failures=len(report.failures), scores=scores)
     if matches:
         row.pred_matches = statistics.mean(m for m, _ in matches)
         row.true_inliers = statistics.mean(i for _, i in matches)
@@ -424,6 +428,7 @@ def score_subset(row: Row, ests: list[Estimate], ts: TestSet, work: Path) -> Row
         row.pred_matches,
         row.true_inliers,
         row.failures,
+        scores=scores,
     )
 
 
@@ -504,8 +509,19 @@ def targets_met(
         top = max(learned, key=ar)
         out.append(
             f"- {where}: DCP-MN+ICP AR {_f(ar(ours))} vs best classical {best.method} {_f(ar(best))} → "
-            f"{'met' if ar(ours) > ar(best) else 'NOT met'} (best learned: {top.method} {_f(ar(top))})"
+            f"{'met' if ar(ours) > ar(best) else 'NOT met'} (best learned: {top.method} {_f(ar(top))}; "
+            f"{paired(ours, best)})"
         )
+
+    def paired(a: Row, b: Row) -> str:
+        """a − b in AR with its 95 % interval over resampled images (metrics/bootstrap.py)."""
+        if a.scores is None or b.scores is None:
+            return "no paired interval"
+        try:
+            d = ar_difference(a.scores, b.scores)
+        except PoseregError as e:
+            return f"no paired interval: {e}"
+        return f"paired difference {d.value:+.3f}, 95 % interval [{d.low:+.3f}, {d.high:+.3f}]: {d.verdict}"
 
     def network_adds(where: str, by: dict[str, Row]) -> None:
         ours, bare = by.get("dcp-mn+icp"), by.get(NO_NETWORK_ROW)
@@ -513,7 +529,8 @@ def targets_met(
             out.append(
                 f"- (not an issue target) {where}: DCP-MN+ICP AR {_f(ar(ours))} vs the same hypotheses and "
                 f"verification without the network ({NO_NETWORK_ROW}) {_f(ar(bare))} → the network "
-                f"{'adds' if ar(ours) > ar(bare) else 'does not add'} {_f(ar(ours) - ar(bare))}"
+                f"{'adds' if ar(ours) > ar(bare) else 'does not add'} {_f(ar(ours) - ar(bare))} "
+                f"({paired(ours, bare)})"
             )
 
     for name, rows in tables.items():

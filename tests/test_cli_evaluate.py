@@ -177,3 +177,34 @@ def test_targets_file_restricts_the_targets(tmp_path, capsys):
     )
     assert rc == 0 and "2 targets, 2 of 8 estimates scored" in capsys.readouterr().out
     assert json.loads((out / "scores.json").read_text())["targets_per_object"] == {"1": 1, "5": 1}
+
+
+@pytest.mark.timeout(120)
+def test_ar_intervals_and_paired_difference(tmp_path, capsys):
+    ds = synthetic_dataset(tmp_path / "synth", n_images=3, depth=True)
+    gts = ds.scene_gt("test", 0)
+    exact, off = tmp_path / "exact_synth-test.csv", tmp_path / "off_synth-test.csv"
+    write_results(exact, [Estimate(0, im, 1, 1.0, g.R, g.t) for im, poses in gts.items() for g in poses[:2]])
+    turn = axis_angle([0, 0, 1], np.pi / 2)  # image 1, first instance: 90° off
+    write_results(
+        off,
+        [
+            Estimate(0, im, 1, 1.0, turn @ g.R if (im, k) == (1, 0) else g.R, g.t)
+            for im, poses in gts.items()
+            for k, g in enumerate(poses[:2])
+        ],
+    )
+    root = str(tmp_path / "synth")
+    rc = main(["evaluate", str(exact), str(off), "--root", root, "--out", str(tmp_path / "o")])
+    text = capsys.readouterr().out
+    assert rc == 0 and "95 % interval over 2000 resamples of the 3 test images" in text
+    assert "exact: 1.000 [1.000, 1.000]" in text
+    line = next(ln for ln in text.splitlines() if "− exact" in ln)
+    assert line.strip().startswith("off: 0.") and "(not told apart, paired)" in line  # only 3 images
+    s = json.loads((tmp_path / "o" / "off_synth-test" / "scores.json").read_text())
+    d = s["intervals"]["ar_minus_exact"]
+    assert d["value"] == pytest.approx(s["scores"]["ar"] - 1.0) and d["low"] < d["value"] < 0 == d["high"]
+    assert main(["evaluate", str(exact), "--root", root, "--draws", "0"]) == 0
+    assert "interval" not in capsys.readouterr().out
+    assert main(["evaluate", str(exact), "--root", root, "--draws", "-1"]) == 2
+    assert "--draws must be ≥ 0" in capsys.readouterr().err

@@ -10,7 +10,8 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from posereg.bop.dataset import BopDataset
 from posereg.cli.app import app, console, err_console
 from posereg.errors import PoseregError
-from posereg.metrics import ALL_METRICS, Scores, evaluate
+from posereg.metrics import ALL_METRICS, BOP_METRICS, Scores, evaluate
+from posereg.metrics.bootstrap import DRAWS, Interval, ar_difference, ar_interval
 from posereg.metrics.plots import plot_per_object, plot_recall_curves
 from posereg.metrics.report import object_table, summary_table, write_errors_csv, write_scores_json
 
@@ -43,6 +44,32 @@ def _print_wide(table) -> None:
         console.width = old
 
 
+def _intervals(all_scores: list[Scores], draws: int, seed: int) -> dict[str, dict[str, Interval]]:
+    """Print AR's interval per method and each method's paired difference from the first; return them
+    by method for scores.json. Methods without AR (a BOP metric skipped) are left out."""
+    with_ar = [s for s in all_scores if all(m in s.image_counts for m in BOP_METRICS)]
+    out: dict[str, dict[str, Interval]] = {}
+    if not with_ar:
+        return out
+    first = with_ar[0]
+    n = len(first.image_counts[BOP_METRICS[0]].images)
+    console.print(f"AR, 95 % interval over {draws} resamples of the {n} test images:", highlight=False)
+    for s in with_ar:
+        out[s.method] = {"ar": ar_interval(s, draws, seed=seed)}
+        line = f"  {s.method}: {out[s.method]['ar']}"
+        if s is not first:
+            try:
+                d = ar_difference(s, first, draws, seed=seed)
+            except PoseregError as e:
+                line += f"  (no paired difference: {e})"
+            else:
+                out[s.method][f"ar_minus_{first.method}"] = d
+                interval = f"{d.value:+.3f} [{d.low:+.3f}, {d.high:+.3f}]"
+                line += f"  − {first.method}: {interval} ({d.verdict}, paired)"
+        console.print(line, highlight=False, soft_wrap=True)
+    return out
+
+
 @app.command("evaluate")
 def evaluate_cmd(
     results: list[Path] = typer.Argument(
@@ -64,11 +91,20 @@ def evaluate_cmd(
     out: Path | None = typer.Option(None, "--out", help="Folder for scores.json, errors.csv and PNG plots."),
     workers: int = typer.Option(1, "--workers", help="Processes over images for the error computation."),
     per_object: bool = typer.Option(False, "--per-object", help="Also print a per-object table."),
+    draws: int = typer.Option(
+        DRAWS,
+        "--draws",
+        help="Bootstrap resamples of the test images for AR's 95 % interval, and for each method's paired "
+        "difference from the first (0: none).",
+    ),
+    seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resamples."),
 ) -> int:
     """Score pose estimates with the BOP 2019 protocol (headless VSD) and the paper's extras."""
     names = _parse_metrics(metrics)
     if workers < 1:
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")
+    if draws < 0:
+        raise PoseregError(f"--draws must be ≥ 0, got {draws}")
     ds = BopDataset(root, dataset)
     all_scores: list[Scores] = []
     for path in results:
@@ -110,10 +146,11 @@ def evaluate_cmd(
             highlight=False,
         )
 
+    intervals = _intervals(all_scores, draws, seed) if draws else {}
     if out is not None:
         for s, path in zip(all_scores, results, strict=True):
             d = out if len(all_scores) == 1 else out / path.stem
-            write_scores_json(d / "scores.json", s)
+            write_scores_json(d / "scores.json", s, intervals.get(s.method))
             write_errors_csv(d / "errors.csv", s)
             plot_per_object(s, d)
         plot_recall_curves(all_scores, out)

@@ -31,7 +31,7 @@ from posereg.metrics.protocol import (
     VSD_TAUS,
     vsd_delta,
 )
-from posereg.metrics.recall import Recalls, TargetGroup, recalls
+from posereg.metrics.recall import ImageCounts, Recalls, TargetGroup, image_counts, recalls
 
 ORTHONORMAL_TOL = 1e-2  # |R Rᵀ − I| above this is reported (BOP accepts such R; real GT reaches 2e-3)
 
@@ -72,6 +72,7 @@ class Scores:
     seconds: float = 0.0
     est_lines: list[int] | None = None  # results-CSV line of each estimate (None: estimates given as a list)
     time_per_image: float | None = None  # mean of the per-image times (None if any is −1), as BOP reports
+    image_counts: dict[str, ImageCounts] = field(default_factory=dict)  # per metric, for metrics/bootstrap.py
 
     @property
     def instances_per_second(self) -> float:
@@ -390,6 +391,7 @@ def _scores(
         n_estimates=len(ests),
         n_evaluated=sum(len(g.est_rows) for g in groups),
         records=_records(groups, computed),
+        image_counts={m: image_counts(groups, m, n_taus) for m in computed if m in BOP_METRICS},
         skipped=skipped,
         warnings=warnings,
         seconds=seconds,

@@ -76,6 +76,32 @@ class Recalls:
         return float(self.per_object[obj_id].mean())
 
 
+@dataclass
+class ImageCounts:
+    """Per test image: its matched valid instances per threshold and its valid instances. A split's
+    recall is Σ tp / Σ n over its images: what a bootstrap over images reweights (metrics/bootstrap.py)."""
+
+    images: list[tuple[int, int]]  # (I,) (scene_id, im_id), sorted
+    tp: np.ndarray  # (I, T) — VSD: (I, T_τ, T)
+    n: np.ndarray  # (I,) valid GT instances
+
+
+def image_counts(groups: list[TargetGroup], metric: str, n_taus: int = 0) -> ImageCounts:
+    """:class:`ImageCounts` of ``metric`` at the protocol's thresholds."""
+    th = np.asarray(SPECS[metric].thresholds, np.float64)
+    shape = (n_taus, len(th)) if metric == "vsd" else (len(th),)
+    images = sorted({(g.scene_id, g.im_id) for g in groups})
+    row = {k: i for i, k in enumerate(images)}
+    tp = np.zeros((len(images), *shape), np.int64)
+    n = np.zeros(len(images), np.int64)
+    for g in groups:
+        i = row[(g.scene_id, g.im_id)]
+        n[i] += g.n_valid
+        if g.n_valid and len(g.est_rows):
+            tp[i] += true_positives(g, metric, th)
+    return ImageCounts(images, tp, n)
+
+
 def recalls(groups: list[TargetGroup], metric: str, thresholds=None, n_taus: int = 0) -> Recalls:
     """Recall of ``metric`` at each threshold (default: the protocol's), overall and per object."""
     th = np.asarray(SPECS[metric].thresholds if thresholds is None else thresholds, np.float64)

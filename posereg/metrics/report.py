@@ -5,13 +5,14 @@ from __future__ import annotations
 import csv
 import io
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 from rich import box
 from rich.table import Table
 
 from posereg.fsutil import atomic_write, write_json
+from posereg.metrics.bootstrap import Interval
 from posereg.metrics.evaluate import Scores
 from posereg.metrics.protocol import COLUMNS, SPECS, VSD_TAUS
 
@@ -35,8 +36,9 @@ def _fmt(v: float | None, digits: int = 3) -> str:
     return "—" if v is None else f"{v:.{digits}f}"
 
 
-def scores_dict(s: Scores) -> dict:
-    """JSON-ready summary: overall and per-object values, recall per threshold, what was skipped and why."""
+def scores_dict(s: Scores, intervals: Mapping[str, Interval] | None = None) -> dict:
+    """JSON-ready summary: overall and per-object values, recall per threshold, what was skipped and why,
+    and the bootstrap intervals given (metrics/bootstrap.py), by name."""
 
     def num(v):
         return None if v is None or not math.isfinite(v) else float(v)
@@ -71,11 +73,15 @@ def scores_dict(s: Scores) -> dict:
         "time_per_image": s.time_per_image,
         "seconds": s.seconds,
         "instances_per_second": s.instances_per_second,
+        "intervals": {
+            k: {"value": v.value, "low": v.low, "high": v.high, "level": v.level, "n_images": v.n_images}
+            for k, v in (intervals or {}).items()
+        },
     }
 
 
-def write_scores_json(path: str | Path, s: Scores) -> None:
-    write_json(path, scores_dict(s))
+def write_scores_json(path: str | Path, s: Scores, intervals: Mapping[str, Interval] | None = None) -> None:
+    write_json(path, scores_dict(s, intervals))
 
 
 def errors_csv_header(s: Scores) -> list[str]:
