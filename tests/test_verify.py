@@ -13,7 +13,14 @@ from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rota
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceGrid, sample_surface, surface_cloud
 from posereg.methods.refine import Refined
-from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness, to_model_frame
+from posereg.methods.verify import (
+    MaskPull,
+    Silhouette,
+    align_batch,
+    distinct,
+    surface_fitness,
+    to_model_frame,
+)
 from posereg.synth.objects import make_object
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -188,3 +195,29 @@ def test_a_view_whose_parts_do_not_fit_is_refused():
         View(depth, np.zeros((64, 48), bool), K)
     with pytest.raises(PoseregError, match="do not fit"):
         View(depth, np.zeros((48, 64), bool), K[:2])
+
+
+def test_mask_pull_pins_a_slide_that_the_depth_leaves_free(half_hidden_bar):
+    """Seen from above, the bar's visible half is one face: a slide along it fits the depth as well as the
+    truth, so point-to-plane alignment keeps it (damped). The mask does not fit it: pulling the visible
+    samples that land off the mask back onto it recovers the pose, to the mask's resolution (a pixel is
+    1.2 mm at 700 mm)."""
+    model, true, _, view = half_hidden_bar
+    y = target_cloud(view.depth_mm, view.mask, K, model.size, np.random.default_rng(0))
+    cache = SurfaceCache()
+    index, normals = cache.index(model), np.asarray(cache.get(model).normals)
+    samples, sample_normals = sample_surface(model, 2000, 0)
+    sil = Silhouette(view, 20.0, 5.0)
+    pull = MaskPull(sil, samples, sample_normals)
+    for slide in ([6.0, -3.0, 0.0], [0.0, -4.0, 0.0], [3.0, 3.0, 0.0], [8.0, 0.0, 0.0]):
+        start = pose(np.eye(3), true[:3, 3] + slide)[None]
+        depth_only = align_batch(index, normals, y, start, (20.0,), 10)[0]
+        pulled = align_batch(index, normals, y, start, (20.0,), 10, pull)[0]
+        assert np.linalg.norm(depth_only[:3, 3] - true[:3, 3]) > 0.7 * np.linalg.norm(slide)  # it stays
+        assert np.linalg.norm(pulled[:3, 3] - true[:3, 3]) < 1.8, slide
+        assert rotation_error_deg(pulled[:3, :3], np.eye(3)) < 1.2, slide
+        before, after = sil.excess(samples, sample_normals, np.stack([start[0], pulled]))
+        assert after < before / 3
+    # slid towards the plate, the bar's end goes behind it: nothing leaves the mask, nothing is pulled
+    start = pose(np.eye(3), true[:3, 3] + [-4.0, 0.0, 0.0])[None]
+    assert sil.excess(samples, sample_normals, start)[0] < 0.02

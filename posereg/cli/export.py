@@ -55,7 +55,6 @@ def bop_export(
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
-    icp_mode: mo.ICPMode = "point",
     icp_candidates: mo.ICPCandidates = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
@@ -72,7 +71,7 @@ def bop_export(
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
     meth = mo.MethodOptions(
-        method, checkpoint, icp, icp_mode, icp_candidates, hypotheses, device, precision, threads, seed
+        method, checkpoint, icp, icp_candidates, hypotheses, device, precision, threads, seed
     ).build()
     out_csv = Path(out)
     if out.endswith(("/", os.sep)) or out_csv.is_dir():

@@ -18,9 +18,10 @@ Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | 
 Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
 UseICP = Annotated[
     bool,
-    typer.Option("--icp", help="Verify and refine with ICP (point-to-plane 40→20 mm, Open3D ICP at 10 mm)."),
+    typer.Option(
+        "--icp", help="Verify and refine with ICP (point-to-plane to the model and onto the mask, 40→20 mm)."
+    ),
 ]
-ICPMode = Annotated[str, typer.Option("--icp-mode", help="The final Open3D ICP's objective: point | plane.")]
 ICPCandidates = Annotated[
     int | None,
     typer.Option(
@@ -53,7 +54,6 @@ class MethodOptions:
     method: str
     checkpoint: Path | None
     icp: bool
-    icp_mode: str
     icp_candidates: int | None
     hypotheses: int | None
     device: str
@@ -70,7 +70,7 @@ class MethodOptions:
         return make_method(
             self.method,
             checkpoint=self.checkpoint,
-            icp=self.icp_mode if self.icp else None,
+            icp="point" if self.icp else None,  # with a mask, the mask-aware alignment is the last stage
             icp_candidates=self.icp_candidates,
             device=self.device,
             seed=self.seed,

@@ -1,7 +1,7 @@
 """``posereg register``: the pose of one object in one frame (depth + mask + model + intrinsics).
 
 posereg register DEPTH.png MASK.png MODEL.ply (--K fx,fy,cx,cy | --camera scene_camera.json[:IM_ID])
-    [--depth-scale S] [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--icp [--icp-mode plane]]
+    [--depth-scale S] [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--icp]
     [--init pose.json] [--out pose.json] [--overlay out.png] [--rgb RGB.png]
 """
 
@@ -102,7 +102,6 @@ def register(
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
-    icp_mode: mo.ICPMode = "point",
     icp_candidates: mo.ICPCandidates = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
@@ -130,7 +129,7 @@ def register(
             f"image is {image.shape[1]}x{image.shape[0]}, depth is {depth_mm.shape[1]}x{depth_mm.shape[0]}",
         )
     meth = mo.MethodOptions(
-        method, checkpoint, icp, icp_mode, icp_candidates, hypotheses, device, precision, threads, seed
+        method, checkpoint, icp, icp_candidates, hypotheses, device, precision, threads, seed
     ).build()
     where = f"{mask}"
     res = estimate_pose(

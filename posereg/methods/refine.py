@@ -15,9 +15,11 @@
    (:class:`~posereg.methods.verify.Silhouette`). Lower is better; near-duplicate poses (< 5°, < 5 % of
    the diameter) count once.
 3. **Fine**: the best ``keep`` get the same point-to-plane ICP on all scene points with exact nearest
-   samples (a KD-tree built once per object) at ``max_distance_mm``; the best of them by the same ranking
-   gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals) at half that
-   distance and is the pose.
+   samples (a KD-tree built once per object) at ``max_distance_mm``, and, when the view is known, the
+   model's visible samples that fall off the instance mask are pulled back onto it in the same steps
+   (:class:`~posereg.methods.verify.MaskPull`); the best of them by the same ranking is the pose. Without
+   a view, it then gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh
+   normals, ``mode``) at half that distance.
 
 Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
@@ -30,7 +32,9 @@ to 143 and the stage from 52 to 29 ms, and Open3D ICP, which rebuilds a KD-tree 
 call (~4 ms of a ~6.5 ms call), now runs once. The truncated mean distance ranks better than the fraction of
 points within the threshold, which saturates (78.8 vs 76.1 % < 10° on a synthetic split); scene-to-model
 distances cannot see a pose that fits the visible points but puts the rest of the object where the camera
-saw something else, the silhouette term does (YCB-V AR 0.501 → 0.555 when it came).
+saw something else, the silhouette term does (YCB-V AR 0.501 → 0.555 when it came). Depth-only ICP then
+let the picks drift where depth and mask disagree by a few pixels, and a flipped pose often ranked above the
+drifted right one: pulling the picks onto the mask as well raised YCB-V AR from 0.696 to 0.740 (DCP-MN+ICP).
 """
 
 from __future__ import annotations
@@ -43,7 +47,7 @@ import numpy as np
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, run_icp, scene_cloud
-from posereg.methods.verify import Silhouette, align_batch, distinct, surface_fitness
+from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
 KEEP = 3  # default coarse poses refined on every scene point (the best of them: Open3D ICP)
@@ -110,16 +114,22 @@ class Refined(RegistrationMethod):
         sub = points[perm[:COARSE_POINTS]]  # (≤128, 3)
         coarse_mm = tuple(s * d for s in COARSE_SCALES)
         aligned = align_batch(near, normals, sub, starts, coarse_mm, COARSE_ITERATIONS)  # (H, 4, 4)
+        sil = None if view is None else Silhouette(view, d, SILHOUETTE_RADIUS_PX)
+        samples = self._silhouette_samples(model) if sil is not None else None
+        cost = self._cost(fine, sil, samples)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         if len(aligned) > 1:
-            cost = self._cost(model, fine, view)
             order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
             picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         d_pick, d_final = (s * d for s in FINE_SCALES)
-        refined = align_batch(fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS)  # (k, 4, 4)
+        pull = None if sil is None or samples is None else MaskPull(sil, *samples)
+        refined = align_batch(
+            fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS, pull
+        )  # (k, 4, 4)
         # ties keep the better-ranked pick
-        best = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
-        T, _ = run_icp(scene, surface, best, (d_final,), self.mode, self.max_iterations)
+        T = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
+        if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
+            T, _ = run_icp(scene, surface, T, (d_final,), self.mode, self.max_iterations)
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         dt = time.perf_counter() - t0
         return RegistrationResult(
@@ -132,22 +142,28 @@ class Refined(RegistrationMethod):
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
         )
 
+    def _silhouette_samples(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
+        """The model's samples (S, 3) and unit normals (S, 3) that are projected into the view."""
+        cloud = self.silhouette_surfaces.get(model)
+        return np.asarray(cloud.points), np.asarray(cloud.normals)
+
     def _cost(
-        self, model: ObjectModel, fine: SurfaceDistance, view: View | None
+        self,
+        fine: SurfaceDistance,
+        sil: Silhouette | None,
+        samples: tuple[np.ndarray, np.ndarray] | None,
     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
-        truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess
-        when the view is known. The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
+        truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess of
+        the model's ``samples`` (points, normals) when the view is known. The returned function maps scene
+        points (P, 3) and poses (H, 4, 4) → (H,)."""
         tau = self.max_distance_mm / 2
-        if view is None:
+        if sil is None or samples is None:
             return lambda pts, poses: surface_fitness(fine, pts, poses, tau)[1] / tau
-        sil = Silhouette(view, self.max_distance_mm, SILHOUETTE_RADIUS_PX)
-        cloud = self.silhouette_surfaces.get(model)
-        samples, normals = np.asarray(cloud.points), np.asarray(cloud.normals)  # (S, 3) each, model frame
 
         def cost(pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
             trunc = surface_fitness(fine, pts, poses, tau)[1] / tau  # (H,) in [0, 1]
-            return trunc + SILHOUETTE_WEIGHT * sil.excess(samples, normals, poses)
+            return trunc + SILHOUETTE_WEIGHT * sil.excess(*samples, poses)
 
         return cost
 

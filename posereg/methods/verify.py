@@ -17,6 +17,8 @@ truncated at 10 mm, 79 % (methods/refine.py).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from posereg.geometry.transforms import rotvec_to_matrix
@@ -50,6 +52,7 @@ def align_batch(
     starts: np.ndarray,
     distances_mm: tuple[float, ...],
     iterations: int,
+    pull: MaskPull | None = None,
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
@@ -59,7 +62,8 @@ def align_batch(
     or a can converges in a few steps where point-to-point creeps (on the 260 real YCB-V instances, all 24
     network hypotheses refined this way put 146 under MSSD < 0.1·d against 113 point-to-point,
     docs/EXPERIMENTS.md). A start with fewer than 6 pairs in a stage keeps its pose; motions the pairs do
-    not constrain (a single planar face) are damped, not guessed.
+    not constrain (a single planar face) are damped, not guessed. With ``pull`` (:class:`MaskPull`) the
+    model's visible samples that fall off the instance mask are also drawn back onto it.
     """
     poses = np.array(starts, np.float64)  # (H, 4, 4) model → camera
     points = np.asarray(points, np.float64)  # (P, 3) camera frame
@@ -78,6 +82,9 @@ def align_batch(
             b = np.einsum("hpk,hpk->hp", s - q, n)  # (H, P) signed distance to each tangent plane
             AtA = A.transpose(0, 2, 1) @ A  # (H, 6, 6)
             Atb = (A.transpose(0, 2, 1) @ b[..., None])[..., 0]  # (H, 6)
+            if pull is not None:
+                JtJ, Jtr = pull.normal_equations(poses, w.sum(1))  # (H, 6, 6), (H, 6)
+                AtA, Atb = AtA + JtJ, Atb + Jtr
             damp = STEP_DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
             x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
             x[~ok] = 0.0
@@ -125,6 +132,7 @@ class Silhouette:
         self.depth = np.asarray(view.depth_mm, np.float64)  # (H, W) mm
         self.K = np.asarray(view.K, np.float64)  # (3, 3)
         self.tau, self.radius = float(tau_mm), float(radius_px)
+        self._nearest: np.ndarray | None = None  # (h', w', 2) nearest mask pixel of each crop pixel, lazily
         vs, us = np.nonzero(mask)
         self.empty = len(us) == 0
         if self.empty:
@@ -141,6 +149,27 @@ class Silhouette:
         (model frame) of min(distance off the mask / radius_px, 1), in [0, 1]; 1 if none is visible."""
         if self.empty:
             return np.zeros(len(poses))
+        _, seen, off, _ = self.project(samples, normals, poses)
+        penalty = np.minimum(off / self.radius, 1.0)  # (H, S)
+        n = seen.sum(1)  # (H,)
+        return np.where(n > 0, (penalty * seen).sum(1) / np.maximum(n, 1), 1.0)
+
+    def nearest_mask_pixel(self, cu: np.ndarray, cv: np.ndarray) -> np.ndarray:
+        """Crop pixels (...) → the image coordinates (..., 2) [u, v] of the mask pixel nearest each."""
+        if self._nearest is None:
+            import cv2
+
+            crop = (self.off > 0).astype(np.uint8)  # 0 on the mask
+            _, label = cv2.distanceTransformWithLabels(crop, cv2.DIST_L2, 3, labelType=cv2.DIST_LABEL_PIXEL)
+            on = np.argwhere(crop == 0)  # (M, 2) [row, col], raster order = label order
+            self._nearest = (on[label - 1][..., ::-1] + [self.u0, self.v0]).astype(np.float64)  # (h', w', 2)
+        return self._nearest[cv, cu]
+
+    def project(
+        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """The samples (S, 3) under each pose (H, 4, 4): camera-frame points (H, S, 3), visible (H, S), px
+        off the mask (H, S) (∞ outside the crop) and their crop pixels (cu, cv) (H, S) each (clipped)."""
         R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
         q = samples[None] @ R.transpose(0, 2, 1) + t[:, None]  # (H, S, 3) camera frame
         facing = np.einsum("hsk,hsk->hs", normals[None] @ R.transpose(0, 2, 1), q) < 0  # (H, S)
@@ -154,7 +183,63 @@ class Silhouette:
         cu, cv = u - self.u0, v - self.v0  # (H, S) in the crop
         ch, cw = self.off.shape
         in_crop = (cu >= 0) & (cu < cw) & (cv >= 0) & (cv < ch)
-        off = np.where(in_crop, self.off[np.clip(cv, 0, ch - 1), np.clip(cu, 0, cw - 1)], np.inf)  # (H, S)
-        penalty = np.minimum(off / self.radius, 1.0)  # (H, S)
-        n = seen.sum(1)  # (H,)
-        return np.where(n > 0, (penalty * seen).sum(1) / np.maximum(n, 1), 1.0)
+        cu, cv = np.clip(cu, 0, cw - 1), np.clip(cv, 0, ch - 1)
+        off = np.where(in_crop, self.off[cv, cu], np.inf)  # (H, S)
+        return q, seen, off, (cu, cv)
+
+
+PULL_WEIGHT = 3.0  # the mask's share of the picks' alignment, against the scene points (see MaskPull)
+PULL_MAX_PX = 10.0  # samples farther off the mask are not pulled (a wrong pose, not a drift)
+
+
+@dataclass
+class MaskPull:
+    """Draws the model's visible samples that land off the instance mask back onto it, inside the
+    point-to-plane alignment (:func:`align_batch`).
+
+    Depth alone lets a pose drift where the depth and the mask disagree by a few pixels (a face slides
+    along itself, the sensor's edges pull): on the 260 real YCB-V instances, ICP from the GT pose moved the
+    picks' silhouettes enough that a flipped pose ranked first. Each visible sample whose pixel is off the
+    mask (by at most ``max_px``) adds a residual: the camera-frame x, y from its projection to the centre of
+    the nearest mask pixel, at its depth, weighted ``weight`` × (scene points kept) / (visible samples), so
+    the mask counts like the depth whatever the sample and point counts. Aiming at pixel centres draws the
+    silhouette up to a pixel inside the mask's edge (~1 mm at 0.7 m on a clean render); aiming half a pixel
+    short measured 0.02 lower on YCB-V. Pulling the 3 picks this way, in place of a final depth-only ICP,
+    raised DCP-MN+ICP's AR there from 0.696 to 0.740 and that of ICP from the 24 hypotheses from 0.681 to
+    0.753 (docs/EXPERIMENTS.md).
+    """
+
+    silhouette: Silhouette
+    samples: np.ndarray  # (S, 3) model frame
+    normals: np.ndarray  # (S, 3) unit
+    weight: float = PULL_WEIGHT
+    max_px: float = PULL_MAX_PX
+
+    def normal_equations(self, poses: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """JᵀWJ (H, 6, 6) and JᵀWr (H, 6) of the off-mask residuals in align_batch's step x = [ω, v]
+        (a scene point q in the model frame moves to dR q + v), with ``kept`` (H,) scene points per pose."""
+        H = len(poses)
+        JtJ, Jtr = np.zeros((H, 6, 6)), np.zeros((H, 6))
+        if self.silhouette.empty:
+            return JtJ, Jtr
+        sil = self.silhouette
+        q, seen, off, (cu, cv) = sil.project(self.samples, self.normals, poses)  # (H, S, 3), (H, S) …
+        h, s = np.nonzero(seen & (off > 0) & (off <= self.max_px))  # (Q,) (pose, sample) pairs off the mask
+        if not len(h):
+            return JtJ, Jtr
+        z = q[h, s, 2]  # (Q,) mm
+        f, c = sil.K[[0, 1], [0, 1]], sil.K[[0, 1], [2, 2]]  # (2,) focal lengths, principal point
+        uv = f * q[h, s, :2] / z[:, None] + c  # (Q, 2) unrounded projections, px
+        gap = sil.nearest_mask_pixel(cu[h, s], cv[h, s]) - uv  # (Q, 2) px to the nearest mask pixel's centre
+        r = gap * z[:, None] / f  # (Q, 2) mm in the image plane at the sample's depth
+        # the step moves the model point m by R([m]× ω − v) in the camera frame (first order)
+        m, R = self.samples[s], poses[h, :3, :3]  # (Q, 3), (Q, 3, 3)
+        m_x = np.zeros((len(m), 3, 3))  # [m]×
+        m_x[:, 0, 1], m_x[:, 0, 2], m_x[:, 1, 2] = -m[:, 2], m[:, 1], -m[:, 0]
+        m_x -= m_x.transpose(0, 2, 1)
+        J = np.concatenate([R @ m_x, -R], axis=-1)[:, :2]  # (Q, 2, 6): image-plane rows only
+        n_vis = np.maximum(seen.sum(1), 1)  # (H,)
+        wq = (self.weight * np.maximum(kept, 1) / n_vis)[h]  # (Q,)
+        np.add.at(JtJ, h, np.einsum("qak,qal->qkl", J * wq[:, None, None], J))
+        np.add.at(Jtr, h, np.einsum("qak,qa->qk", J * wq[:, None, None], r))
+        return JtJ, Jtr
