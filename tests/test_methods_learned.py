@@ -91,7 +91,9 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
             np.testing.assert_allclose(r.candidates[24:, :3, :3], cube_group(), atol=1e-12)
             centre = x.mean(0)
             moved = r.candidates[24:, :3, :3] @ centre + r.candidates[24:, :3, 3]  # (24, 3)
-            np.testing.assert_allclose(moved, np.broadcast_to(y.mean(0), moved.shape), atol=1e-6)
+            # placed as icp places its starts: the centre 0.2·d behind the target centroid, on its ray
+            behind = y.mean(0) * (1 + 0.2 * obj.diameter / np.linalg.norm(y.mean(0)))
+            np.testing.assert_allclose(moved, np.broadcast_to(behind, moved.shape), atol=1e-6)
 
 
 def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):

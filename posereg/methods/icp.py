@@ -16,9 +16,11 @@ import numpy as np
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import (
+    FRONT_OFFSET_REL,
     RegistrationMethod,
     RegistrationResult,
     View,
+    centre_behind,
     hypothesis_rotations,
     hypothesis_starts,
 )
@@ -210,17 +212,10 @@ def run_icp(
 def centroid_init(
     model: ObjectModel, surface: o3d.geometry.PointCloud, target: np.ndarray, depth_offset_rel: float = 0.2
 ) -> np.ndarray:
-    """Identity rotation; the model centroid on the target centroid pushed ``depth_offset_rel``·diameter
-    further along the viewing ray (the paper's ICP baseline, corrected for seeing only the front).
-
-    A view shows the surface facing the camera, whose centroid lies in front of the object's centre;
-    on renders of the 7 procedural object kinds (8° and 20° from identity) the offset 0.2 raised ICP's
-    success (< 2°, < 5 mm) from 3 of 14 to 11 of 14.
-    """
-    c = np.asarray(target, np.float64).mean(0)  # (3,)
-    ray = c / max(float(np.linalg.norm(c)), 1e-9)
+    """Identity rotation; the model centroid at :func:`~posereg.methods.base.centre_behind` the target
+    centroid (the paper's ICP baseline, corrected for seeing only the front)."""
     T = np.eye(4)
-    T[:3, 3] = c + depth_offset_rel * model.diameter * ray - np.asarray(surface.points).mean(0)
+    T[:3, 3] = centre_behind(target, model.diameter, depth_offset_rel) - np.asarray(surface.points).mean(0)
     return T
 
 
@@ -242,7 +237,7 @@ class ICPMethod(RegistrationMethod):
         schedule_rel: tuple[float, ...] = (0.25, 0.1, 0.05),
         mode: str = "point",
         max_iterations: int = 30,
-        depth_offset_rel: float = 0.2,
+        depth_offset_rel: float = FRONT_OFFSET_REL,
         surface: SurfaceParams = SurfaceParams(),
         hypotheses: int = 1,
     ):

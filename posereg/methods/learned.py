@@ -9,7 +9,8 @@ network trained on a limited relative-rotation range (the ``cpu`` preset) covers
 the one with the highest *fitness* — the fraction of target points with a transformed source point within
 ``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
 ties broken by the network's confidence; every hypothesis's pose comes back, in that order, as the result's
-``candidates``, followed by the hypotheses themselves (G_h, source centroid on target centroid), which ICP
+``candidates``, followed by the hypotheses themselves (G_h about the source centroid, placed behind the
+target centroid as ``icp`` places its starts: :func:`~posereg.methods.base.centre_behind`), which ICP
 refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
 lose it then (real YCB-V, `cpu` DCP-MN + ICP: AR 0.675 → 0.70; the bare hypotheses alone, ``icp
 --hypotheses 24`` + ICP, 0.68: docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
@@ -41,6 +42,7 @@ from posereg.methods.base import (
     RegistrationMethod,
     RegistrationResult,
     View,
+    centre_behind,
     hypothesis_rotations,
     hypothesis_starts,
 )
@@ -197,11 +199,11 @@ class LearnedMethod(RegistrationMethod):
             candidates = np.tile(np.eye(4), (2 * len(ranked), 1, 1))  # (2H, 4, 4)
             candidates[: len(ranked), :3, :3] = [r[1] for r in ranked]
             candidates[: len(ranked), :3, 3] = [r[2] for r in ranked]
-            # then what the network started from: the hypotheses, centroid on centroid, or the given init
+            # then what the network started from: the hypotheses (placed like icp's starts), or the init
             if inits[p] is None:
                 centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
-                y_mean = np.asarray(targets[p], np.float64).mean(0)  # (3,) mm, camera frame
-                candidates[len(ranked) :] = hypothesis_starts(self.rotations, centre, y_mean)
+                at = centre_behind(targets[p], models[p].diameter)  # (3,) mm, camera frame
+                candidates[len(ranked) :] = hypothesis_starts(self.rotations, centre, at)
             else:
                 candidates[len(ranked) :] = np.asarray(inits[p], np.float64)
             matches = (
