@@ -7,7 +7,13 @@ from helpers_pairs import make_mesh
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
-from posereg.geometry.transforms import cube_group, diameter_of, random_rotation, rotation_error_deg
+from posereg.geometry.transforms import (
+    axis_angle,
+    cube_group,
+    diameter_of,
+    random_rotation,
+    rotation_error_deg,
+)
 from posereg.methods.learned import LearnedMethod
 from posereg.models.dcp import Prediction, build_model
 from posereg.training import make_config, save_checkpoint
@@ -82,18 +88,40 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
         assert (err < 1e-4) == want_exact
         if want_exact:
             assert r.fitness == 1.0 and np.linalg.norm(r.t - t_gt) < 0.05 * obj.diameter
-            # every hypothesis's pose comes back as a candidate, the kept pose first, then the others; then
-            # the 24 hypotheses themselves, centroid on centroid (here: what the network returned)
-            assert r.candidates.shape == (48, 4, 4) and lm.default_candidates == 48
+            # the kept pose first; the network turned no other hypothesis, so its other poses are left to
+            # the 24 hypotheses themselves, which follow
+            assert r.candidates.shape == (25, 4, 4) and lm.default_candidates == 48
             np.testing.assert_allclose(r.candidates[0], r.transformation)
-            errs = [rotation_error_deg(T[:3, :3], R_gt) for T in r.candidates[:24]]
-            assert errs[0] < 1e-4 and min(errs[1:]) >= 89.0  # the others are other cube rotations
-            np.testing.assert_allclose(r.candidates[24:, :3, :3], cube_group(), atol=1e-12)
+            np.testing.assert_allclose(r.candidates[1:, :3, :3], cube_group(), atol=1e-12)
             centre = x.mean(0)
-            moved = r.candidates[24:, :3, :3] @ centre + r.candidates[24:, :3, 3]  # (24, 3)
+            moved = r.candidates[1:, :3, :3] @ centre + r.candidates[1:, :3, 3]  # (24, 3)
             # placed as icp places its starts: the centre 0.2·d behind the target centroid, on its ray
             behind = y.mean(0) * (1 + 0.2 * obj.diameter / np.linalg.norm(y.mean(0)))
             np.testing.assert_allclose(moved, np.broadcast_to(behind, moved.shape), atol=1e-6)
+
+
+def test_turned_network_poses_are_verified_unturned_ones_left_to_their_hypotheses(ckpt, obj, monkeypatch):
+    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24)
+    turn = torch.tensor(axis_angle([0.0, 0.0, 1.0], np.radians(30.0)), dtype=torch.float32)
+    turned = []
+
+    def half_turns(source, target):
+        B = len(source)
+        on = source[:, 0, 0] > 0  # (B,) turns the hypotheses whose first source point lies at x > 0
+        turned.extend(on.tolist())
+        R = torch.where(on[:, None, None], turn.expand(B, 3, 3), torch.eye(3).expand(B, 3, 3))
+        t = target.mean(1) - source.mean(1)
+        return Prediction(R, t, [torch.zeros(0, 2, dtype=torch.long)] * B, torch.zeros(B))
+
+    monkeypatch.setattr(lm.model, "predict", half_turns)
+    r = lm.register(obj, _target(obj, np.eye(3), np.array([0.0, 0.0, 800.0])))
+    assert 0 < sum(turned) < 24
+    G = cube_group()
+    to_cube = [min(rotation_error_deg(T[:3, :3], g) for g in G) for T in r.candidates[1:-24]]
+    kept_turned = min(rotation_error_deg(r.R, g) for g in G) > 5.0
+    assert len(to_cube) == sum(turned) - kept_turned  # every other turned pose, no unturned one
+    assert min(to_cube, default=30.0) > 29.0
+    np.testing.assert_allclose(r.candidates[-24:, :3, :3], G, atol=1e-12)
 
 
 def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):

@@ -8,12 +8,12 @@ G_h and every (pair, hypothesis) runs in one batched forward pass; the network e
 network trained on a limited relative-rotation range (the ``cpu`` preset) covers SO(3). The kept hypothesis is
 the one with the highest *fitness* — the fraction of target points with a transformed source point within
 ``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
-ties broken by the network's confidence; every hypothesis's pose comes back, in that order, as the result's
-``candidates``, followed by the hypotheses themselves (G_h about the source centroid, placed behind the
+ties broken by the network's confidence; the hypotheses' poses come back, in that order, as the result's
+``candidates`` (except those the network left within UNTURNED_DEG of their hypothesis: the hypothesis
+stands for them), followed by the hypotheses themselves (G_h about the source centroid, placed behind the
 target centroid as ``icp`` places its starts: :func:`~posereg.methods.base.centre_behind`), which ICP
 refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
-lose it then (real YCB-V, `cpu` DCP-MN + ICP: AR 0.675 → 0.70; the bare hypotheses alone, ``icp
---hypotheses 24`` + ICP, 0.68: docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
+lose it then (docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
 hypotheses by its rotation.
 
 CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default: torch's, one
@@ -88,6 +88,12 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+# a network pose turned less than this (degrees) from its hypothesis is not verified on its own (unless it is
+# the pose): on the 260 real YCB-V instances its hypothesis, placed behind the centroid, does as well (AR
+# 0.752 vs 0.753 verifying both, subset 0.761 vs 0.762) at 9 ms less verification (docs/EXPERIMENTS.md)
+UNTURNED_DEG = 5.0
 
 
 class LearnedMethod(RegistrationMethod):
@@ -188,24 +194,33 @@ class LearnedMethod(RegistrationMethod):
             R = (pred.R @ G).cpu().double().numpy()  # (B, 3, 3) pose of the unrotated source
             t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
             conf = pred.confidence.cpu().numpy()
+            turn = np.degrees(
+                np.arccos(np.clip((np.trace(pred.R.cpu().double().numpy(), axis1=1, axis2=2) - 1) / 2, -1, 1))
+            )
             for b, (p, _) in enumerate(chunk):
-                results[p].append(((float(fit[b]), float(conf[b])), R[b], t[b], pred.matches[b]))
+                results[p].append(
+                    ((float(fit[b]), float(conf[b])), R[b], t[b], pred.matches[b], float(turn[b]))
+                )
         out = []
         per_pair = net_time / max(len(models), 1)
         for p, ranked in enumerate(results):
             ranked.sort(key=lambda r: r[0], reverse=True)  # best (fitness, confidence) first; stable on ties
-            (fit_p, conf_p), R, t, matches = ranked[0]
+            (fit_p, conf_p), R, t, matches, _ = ranked[0]
             matches = matches.cpu().numpy()
-            candidates = np.tile(np.eye(4), (2 * len(ranked), 1, 1))  # (2H, 4, 4)
-            candidates[: len(ranked), :3, :3] = [r[1] for r in ranked]
-            candidates[: len(ranked), :3, 3] = [r[2] for r in ranked]
-            # then what the network started from: the hypotheses (placed like icp's starts), or the init
+            # the pose, then the network's other poses that turned their hypothesis (one it left as it was
+            # adds only a translation to the hypothesis, verified below), then the hypotheses themselves
+            # (placed like icp's starts), or the init
+            turned = [ranked[0]] + [r for r in ranked[1:] if r[4] >= UNTURNED_DEG]
+            n = len(turned)
+            candidates = np.tile(np.eye(4), (n + len(ranked), 1, 1))  # (≤ 2H, 4, 4)
+            candidates[:n, :3, :3] = [r[1] for r in turned]
+            candidates[:n, :3, 3] = [r[2] for r in turned]
             if inits[p] is None:
                 centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
                 at = centre_behind(targets[p], models[p].diameter)  # (3,) mm, camera frame
-                candidates[len(ranked) :] = hypothesis_starts(self.rotations, centre, at)
+                candidates[n:] = hypothesis_starts(self.rotations, centre, at)
             else:
-                candidates[len(ranked) :] = np.asarray(inits[p], np.float64)
+                candidates[n:] = np.asarray(inits[p], np.float64)
             matches = (
                 (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
                 .astype(np.int64)
