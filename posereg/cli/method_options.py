@@ -28,7 +28,7 @@ ICPCandidates = Annotated[
         "--icp-candidates",
         help="With --icp: align the method's K best-ranked poses coarsely, refine the best "
         f"{KEEP} with ICP, keep the closest fit (default: a learned method's pose from each rotation "
-        "hypothesis, then the hypotheses: 48; icp: its 24 starts; PPF: its first 24 pose clusters).",
+        "hypothesis, then the hypotheses: up to 48; icp: its 24 starts; PPF: its first 24 pose clusters).",
     ),
 ]
 Hypotheses = Annotated[

@@ -41,7 +41,7 @@ def centre_behind(target: np.ndarray, diameter: float, rel: float = FRONT_OFFSET
     renders of the 7 procedural object kinds (8° and 20° from identity) the offset 0.2 raised ICP's success
     (< 2°, < 5 mm) from 3 of 14 to 11 of 14; on the 260 real YCB-V instances, placing the learned methods'
     24 verified hypotheses this way instead of centroid on centroid raised DCP-MN+ICP's AR from 0.740 to
-    0.759 (docs/EXPERIMENTS.md).
+    0.753 (docs/EXPERIMENTS.md).
     """
     c = np.asarray(target, np.float64).mean(0)  # (3,)
     return c + rel * diameter * c / max(float(np.linalg.norm(c)), 1e-9)

@@ -8,8 +8,8 @@ G_h and every (pair, hypothesis) runs in one batched forward pass; the network e
 network trained on a limited relative-rotation range (the ``cpu`` preset) covers SO(3). The kept hypothesis is
 the one with the highest *fitness* — the fraction of target points with a transformed source point within
 ``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
-ties broken by the network's confidence; the hypotheses' poses come back, in that order, as the result's
-``candidates`` (except those the network left within UNTURNED_DEG of their hypothesis: the hypothesis
+ties broken by the network's confidence; its pose from each hypothesis comes back, in that order, as the
+result's ``candidates`` (except those the network left within UNTURNED_DEG of their hypothesis: the hypothesis
 stands for them), followed by the hypotheses themselves (G_h about the source centroid, placed behind the
 target centroid as ``icp`` places its starts: :func:`~posereg.methods.base.centre_behind`), which ICP
 refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
