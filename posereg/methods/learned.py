@@ -194,9 +194,9 @@ class LearnedMethod(RegistrationMethod):
             R = (pred.R @ G).cpu().double().numpy()  # (B, 3, 3) pose of the unrotated source
             t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
             conf = pred.confidence.cpu().numpy()
-            turn = np.degrees(
-                np.arccos(np.clip((np.trace(pred.R.cpu().double().numpy(), axis1=1, axis2=2) - 1) / 2, -1, 1))
-            )
+            residual = pred.R.cpu().double().numpy()  # (B, 3, 3) the network's turn of each hypothesis
+            cos = (np.trace(residual, axis1=1, axis2=2) - 1) / 2  # (B,)
+            turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))  # (B,) degrees
             for b, (p, _) in enumerate(chunk):
                 results[p].append(
                     ((float(fit[b]), float(conf[b])), R[b], t[b], pred.matches[b], float(turn[b]))
