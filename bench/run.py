@@ -12,7 +12,7 @@
 3. Export + evaluate, per test set (real LM-O frame, real YCB-V frames, synthetic test): every method
    row on the same target clouds; BOP19 VSD/MSSD/MSPD/AR, rotation/translation mAP, ADD, median ms per
    instance, predicted / true-inlier matches (< 20 mm after the GT pose) for the learned methods.
-   PPF (seconds per instance) runs on a fixed subset; every method is reported on that subset too.
+   PPF+ICP runs on every table too (0.4 s per YCB-V instance, 4 s per LM-O one: slow, not too slow).
 4. BENCHMARKS.md: the tables, the command, date, commit, machine, and which targets were met. The
    hand-written reading between the ``<!-- reading -->`` markers of an existing file is kept.
 """
@@ -59,7 +59,6 @@ class Mode:
     test_images: int  # synthetic test split: 1 scene of this many images
     iterations: int | None  # training steps of the other networks (None: the preset's)
     ycbv_images: int | None  # real YCB-V frames used (None: all 60)
-    ppf_images: int  # images of each real set in the PPF subset (evenly spaced)
     main_iterations: int | None  # training steps of the main pair, DCP-MN and DCP-BN (None: the preset's)
     preset: str = "cpu"
     # then the main pair is fine-tuned (`train --init`) this many steps at this learning rate (None: not)
@@ -68,14 +67,13 @@ class Mode:
 
 MODES = {
     # the runner, ~2 min (with a fine-tune stage, as in full)
-    "smoke": Mode("smoke", 1, 4, 3, 20, 2, 1, main_iterations=20, preset="tiny", finetune=(10, 1e-4)),
-    "quick": Mode("quick", 4, 20, 8, 200, 8, 1, main_iterations=200),
+    "smoke": Mode("smoke", 1, 4, 3, 20, 2, main_iterations=20, preset="tiny", finetune=(10, 1e-4)),
+    "quick": Mode("quick", 4, 20, 8, 200, 8, main_iterations=200),
     # DCP-MN and its no-MN twin train the cpu preset's whole 7000 steps (~34 min side by side, one core
     # each); the other networks 1500 (~8 min each): all five at 7000 would take ~2 h here
-    # PPF (~1 s per YCB-V instance) on 12 of the 60 YCB-V frames (~50 instances) and LM-O's one frame
     # the main pair's constant-rate run still improves at its end; 2000 more steps at a tenth of the rate
     # raised DCP-MN's validation accuracy (< 10°) from 0.23 to 0.27 in ~10 min (docs/EXPERIMENTS.md)
-    "full": Mode("full", 8, 40, 16, 1500, None, 12, main_iterations=None, finetune=(2000, 1e-4)),
+    "full": Mode("full", 8, 40, 16, 1500, None, main_iterations=None, finetune=(2000, 1e-4)),
 }
 
 
@@ -299,7 +297,6 @@ class TestSet:
     split: str
     all_instances: bool
     images: set[tuple[int, int]] | None = None  # None: every image of the split's targets
-    ppf_images: set[tuple[int, int]] = field(default_factory=set)
 
 
 def _image_keys(ds: BopDataset, split: str, all_instances: bool) -> list[tuple[int, int]]:
@@ -307,25 +304,18 @@ def _image_keys(ds: BopDataset, split: str, all_instances: bool) -> list[tuple[i
     return sorted({(t.scene_id, t.im_id) for t in targets})
 
 
-def _spaced(keys: list[tuple[int, int]], n: int) -> set[tuple[int, int]]:
-    """n evenly spaced keys (all when there are no more): a subset that spans every scene."""
-    return set(keys[:: max(1, len(keys) // n)][:n])
-
-
 def test_sets(work: Path, synth: Path, mode: Mode) -> list[TestSet]:
     sets = []
     if LMO.is_dir():
         ds = BopDataset(LMO, "lmo")
         keys = _image_keys(ds, "test", False)
-        sets.append(TestSet("LM-O (real, 1 frame)", ds, "test", False, None, _spaced(keys, mode.ppf_images)))
+        sets.append(TestSet("LM-O (real, 1 frame)", ds, "test", False))
     if YCBV.is_dir():
         ds = BopDataset(YCBV, "ycbv")
         keys = _image_keys(ds, "train_real", True)
         step = max(1, len(keys) // mode.ycbv_images) if mode.ycbv_images else 1
         used = keys[::step][: mode.ycbv_images] if mode.ycbv_images else keys
-        sets.append(
-            TestSet("YCB-V (real)", ds, "train_real", True, set(used), _spaced(used, mode.ppf_images))
-        )
+        sets.append(TestSet("YCB-V (real)", ds, "train_real", True, set(used)))
     ds = BopDataset(synth, "synth")
     sets.append(TestSet("Synthetic (held-out test split)", ds, "test", False, None, set()))
     return sets
@@ -342,7 +332,6 @@ class Row:
     pred_matches: float | None = None
     true_inliers: float | None = None
     failures: int = 0
-    subset: str = ""
     scores: Scores | None = field(default=None, repr=False, compare=False)  # for the paired intervals
 
 
@@ -364,7 +353,7 @@ def run_method(
     from posereg.pipeline import export_dataset
 
     base = name.removesuffix("+icp")
-    tag = ts.name.split()[0].lower() + ("-subset" if images is not None and images == ts.ppf_images else "")
+    tag = ts.name.split()[0].lower()
     out_dir = work / "results" / tag
     out_dir.mkdir(parents=True, exist_ok=True)
     csv = out_dir / f"{name.replace('+', '-')}_{ts.dataset.name}-{ts.split}.csv"
@@ -397,7 +386,7 @@ def run_method(
         ts.split,
         method,
         csv,
-        all_instances=ts.all_instances and targets is None,  # a subset comes as a targets file
+        all_instances=ts.all_instances and targets is None,  # chosen images come as a targets file
         targets_path=targets,
         seed=seed,
         on_result=on_result,
@@ -411,25 +400,6 @@ def run_method(
         row.true_inliers = statistics.mean(i for _, i in matches)
     log(f"  {name:16s} AR {_f(scores.overall.get('ar'))}  ms {_f(ms, 0)}  failures {row.failures}")
     return row, ests
-
-
-def score_subset(row: Row, ests: list[Estimate], ts: TestSet, work: Path) -> Row:
-    """Re-score a full-run row on the PPF subset (same estimates, restricted to the subset's images)."""
-    from posereg.metrics import evaluate
-
-    targets = _targets_file(ts, ts.ppf_images, work / "results" / f"targets-ppf-{ts.dataset.name}.json")
-    mine = [e for e in ests if (e.scene_id, e.im_id) in ts.ppf_images]
-    scores = evaluate(mine, ts.dataset, ts.split, targets=targets, method=row.method)
-    return Row(
-        f"{row.method} ({ts.dataset.name})",
-        scores.overall,
-        scores.n_targets,
-        row.ms_per_instance,
-        row.pred_matches,
-        row.true_inliers,
-        row.failures,
-        scores=scores,
-    )
 
 
 # --- report --------------------------------------------------------------------------------------
@@ -488,12 +458,11 @@ def commit() -> str:
 def targets_met(
     tables: dict[str, list[Row]],
     ablation: list[Row],
-    subset: list[Row],
     timing: dict[str, float | None],
     speed: dict[str, str],
 ) -> list[str]:
-    """The issue's targets, checked on the numbers of this run (PPF only on its subset); speed: the
-    speed sections' printed text by title."""
+    """The issue's targets, checked on the numbers of this run; speed: the speed sections' printed text by
+    title."""
     out = []
 
     def ar(r: Row | None) -> float | None:
@@ -536,9 +505,6 @@ def targets_met(
     for name, rows in tables.items():
         if "real" in name:
             versus(name, {r.method: r for r in rows}, list(CLASSICAL_ROWS))
-    for ds in sorted({r.method.rsplit("(", 1)[-1].rstrip(")") for r in subset}):
-        by = {r.method.rsplit(" (", 1)[0]: r for r in subset if r.method.endswith(f"({ds})")}
-        versus(f"PPF subset of {ds}", by, ["ppf+icp"])
     for name, rows in tables.items():
         network_adds(name, {r.method: r for r in rows})
     by = {r.method: r for r in ablation}
@@ -643,7 +609,6 @@ def write_report(
     mode: Mode,
     tables: dict[str, list[Row]],
     ablation: list[Row],
-    subset: list[Row],
     train_info: dict[str, dict],
     timing: dict[str, float | None],
     started: float,
@@ -684,19 +649,12 @@ def write_report(
         "",
         "## Targets",
         "",
-        *(targets_met(tables, ablation, subset, timing, speed) or ["- (not enough rows to check)"]),
+        *(targets_met(tables, ablation, timing, speed) or ["- (not enough rows to check)"]),
         "",
     ]
     for name, rows in tables.items():
         n = rows[0].n_targets if rows else 0
         parts += [f"## {name} — {n} targets", "", table(rows), ""]
-    if subset:
-        parts += [
-            f"## PPF subset — {mode.ppf_images} evenly spaced image(s) of each real set (LM-O: its one)",
-            "",
-            table(subset),
-            "",
-        ]
     if ablation:
         parts += [
             "## Ablations (paper Tables 4–5) — synthetic test split",
@@ -790,7 +748,6 @@ def main(argv: list[str] | None = None) -> int:
             ckpts[name], train_info[name] = best, summary
 
     tables: dict[str, list[Row]] = {}
-    subset_rows: list[Row] = []
     timing: dict[str, float | None] = {}
     classical = {"icp", "fgr", "ransac", "ppf"}
     names = [n for n in (*CLASSICAL_ROWS, *LEARNED_ROWS) if n.removesuffix("+icp") in classical | set(ckpts)]
@@ -800,22 +757,13 @@ def main(argv: list[str] | None = None) -> int:
         log(f"test set {ts.name}")
         rows = []
         for name in names:
-            if name.startswith("ppf"):
-                continue  # seconds per instance: the subset only
             done = run_method(name, ts, ckpts, work, ts.images, args.seed)
             if done is None:
                 continue
             rows.append(done[0])
-            if ts.ppf_images:
-                subset_rows.append(score_subset(done[0], done[1], ts, work))
             if ts.dataset.name == "ycbv":
                 timing[name] = done[0].ms_per_instance
         tables[ts.name] = rows
-        if ts.ppf_images and "ppf+icp" in names:
-            done = run_method("ppf+icp", ts, ckpts, work, ts.ppf_images, args.seed)
-            if done is not None:
-                done[0].method = f"ppf+icp ({ts.dataset.name})"
-                subset_rows.append(done[0])
     ablation: list[Row] = []
     log("ablations")
     synthetic = {r.method: r for r in tables.get(sets[-1].name, [])}
@@ -833,7 +781,7 @@ def main(argv: list[str] | None = None) -> int:
         ("--quick", "--out", "work/BENCHMARKS.quick.md"): "make bench-quick",
     }
     cmd = make.get(tuple(argv)) or " ".join(["python -m bench.run", *argv])
-    write_report(args.out, cmd, mode, tables, ablation, subset_rows, train_info, timing, t0, ckpts)
+    write_report(args.out, cmd, mode, tables, ablation, train_info, timing, t0, ckpts)
     log(f"wrote {args.out} in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 

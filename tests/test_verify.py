@@ -128,6 +128,23 @@ def test_align_batch_on_one_plane_fixes_the_offset_and_leaves_the_free_motions(s
         assert abs(z_turn) < 0.2
 
 
+def test_align_batch_with_an_l1_floor_shrugs_off_far_pairs(square):
+    """A tenth of the scene points float 15 mm above the face (inside the 20 mm gate: a neighbour's surface,
+    mask-edge pixels): least squares lifts the pose by their mean share, 1.5 mm; reweighted as an L1 cost
+    (floor 2 mm) they weigh 1/15 against the face's 1/2 and the pose stays within 0.3 mm."""
+    normals = np.tile([0.0, 0.0, 1.0], (len(square), 1))
+    scene = square[::7] + [0.0, 0.0, 5.0]  # (≈1458, 3) the face 5 mm up: the true offset
+    scene[::10, 2] += 15.0  # every tenth point off the face
+    start = pose(np.eye(3), [0.0, 0.0, 2.0])[None]
+    surface = SurfaceDistance(square)
+    l2 = align_batch(surface, normals, scene, start, (20.0,), 10)[0]
+    l1 = align_batch(surface, normals, scene, start, (20.0,), 10, l1_floor=2.0)[0]
+    assert abs(l2[2, 3] - 5.0) > 1.2
+    assert abs(l1[2, 3] - 5.0) < 0.3
+    with pytest.raises(ValueError, match="l1_floor"):  # the mask pull only comes as an L1 cost
+        align_batch(surface, normals, scene, start, (20.0,), 1, MaskPull(None, square[:1], normals[:1]))
+
+
 def test_distinct_drops_near_duplicates_in_order():
     R = euler_zyx(0.3, 0.2, 0.1)
     a = pose(R, [0, 0, 500.0])
@@ -183,7 +200,8 @@ def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(h
     trunc = surface_fitness(SurfaceCache().index(model), y, np.stack([slid, true]), 10.0)[1]
     assert np.all(trunc < 1.0), trunc
     res = Refined(SlidFirst()).register(model, y, None, view)
-    assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.0
+    # to the mask's resolution: a pixel at the visible end, 60 mm from the centre, is 1.2 mm there (1.15°)
+    assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.2
 
 
 def test_a_view_whose_parts_do_not_fit_is_refused():
@@ -212,7 +230,7 @@ def test_mask_pull_pins_a_slide_that_the_depth_leaves_free(half_hidden_bar):
     for slide in ([6.0, -3.0, 0.0], [0.0, -4.0, 0.0], [3.0, 3.0, 0.0], [8.0, 0.0, 0.0]):
         start = pose(np.eye(3), true[:3, 3] + slide)[None]
         depth_only = align_batch(index, normals, y, start, (20.0,), 10)[0]
-        pulled = align_batch(index, normals, y, start, (20.0,), 10, pull)[0]
+        pulled = align_batch(index, normals, y, start, (20.0,), 10, pull, 2.0)[0]
         assert np.linalg.norm(depth_only[:3, 3] - true[:3, 3]) > 0.7 * np.linalg.norm(slide)  # it stays
         assert np.linalg.norm(pulled[:3, 3] - true[:3, 3]) < 1.8, slide
         assert rotation_error_deg(pulled[:3, :3], np.eye(3)) < 1.2, slide

@@ -60,6 +60,7 @@ FINE_ITERATIONS = 10  # point-to-plane steps of the picks (at most)
 SILHOUETTE_SURFACE = SurfaceParams(n_samples=2000, voxel_rel=1.0 / 200.0)  # what is projected into the view
 SILHOUETTE_RADIUS_PX = 5.0  # off the mask by this much or more: the full penalty
 SILHOUETTE_WEIGHT = 4.0  # the silhouette term's weight against the truncated mean distance (÷ its cap)
+L1_FLOOR = 2.0  # mm (px for the mask): residuals below it weigh as it in the picks' L1 alignment (1–3 tried)
 
 
 class Refined(RegistrationMethod):
@@ -122,10 +123,11 @@ class Refined(RegistrationMethod):
             order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
             picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
         d_pick, d_final = (s * d for s in FINE_SCALES)
-        pull = None if sil is None or samples is None else MaskPull(sil, *samples)
-        refined = align_batch(
-            fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS, pull
-        )  # (k, 4, 4)
+        pull, floor = None, None
+        if sil is not None and samples is not None:  # the mask at the ranking cost's rate, both as L1 costs
+            rate = SILHOUETTE_WEIGHT * (d / 2) / SILHOUETTE_RADIUS_PX  # mm of surface distance per px off
+            pull, floor = MaskPull(sil, *samples, weight=rate), L1_FLOOR
+        refined = align_batch(fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS, pull, floor)
         # ties keep the better-ranked pick
         T = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again

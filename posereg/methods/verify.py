@@ -53,6 +53,7 @@ def align_batch(
     distances_mm: tuple[float, ...],
     iterations: int,
     pull: MaskPull | None = None,
+    l1_floor: float | None = None,
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
@@ -62,9 +63,15 @@ def align_batch(
     or a can converges in a few steps where point-to-point creeps (on the 260 real YCB-V instances, all 24
     network hypotheses refined this way put 146 under MSSD < 0.1·d against 113 point-to-point,
     docs/EXPERIMENTS.md). A start with fewer than 6 pairs in a stage keeps its pose; motions the pairs do
-    not constrain (a single planar face) are damped, not guessed. With ``pull`` (:class:`MaskPull`) the
-    model's visible samples that fall off the instance mask are also drawn back onto it.
+    not constrain (a single planar face) are damped, not guessed. With ``l1_floor`` (mm; px for the mask)
+    every step reweighs each pair by 1 / max(|residual|, floor): iteratively reweighted least squares for
+    the *sum of absolute* distances, the shape of the ranking cost (methods/refine.py), so a few far pairs
+    (mask-edge pixels, a neighbour's surface) no longer drag the pose as their squares do. With ``pull``
+    (:class:`MaskPull`, which needs the floor) the model's visible samples that fall off the instance mask
+    are also drawn back onto it, weighed as the ranking cost weighs them.
     """
+    if pull is not None and l1_floor is None:
+        raise ValueError("the mask pull is weighed as an L1 cost: give l1_floor")
     poses = np.array(starts, np.float64)  # (H, 4, 4) model → camera
     points = np.asarray(points, np.float64)  # (P, 3) camera frame
     eye = np.eye(6)
@@ -73,17 +80,19 @@ def align_batch(
             q = to_model_frame(points, poses)  # (H, P, 3) model frame
             idx, d = surface.lookup(q)  # (H, P), (H, P)
             s, n = surface.samples[idx], normals[idx]  # (H, P, 3) nearest samples and their normals
-            w = d < dist  # (H, P)
-            ok = w.sum(1) >= 6  # (H,)
+            kept = d < dist  # (H, P)
+            ok = kept.sum(1) >= 6  # (H,)
             if not ok.any():
                 break
             # q moved by a small rotation ω and translation v: residual (q − s)·n + ω·(q × n) + v·n
-            A = np.concatenate([np.cross(q, n), n], axis=-1) * w[..., None]  # (H, P, 6), kept pairs only
+            A = np.concatenate([np.cross(q, n), n], axis=-1)  # (H, P, 6)
             b = np.einsum("hpk,hpk->hp", s - q, n)  # (H, P) signed distance to each tangent plane
-            AtA = A.transpose(0, 2, 1) @ A  # (H, 6, 6)
-            Atb = (A.transpose(0, 2, 1) @ b[..., None])[..., 0]  # (H, 6)
-            if pull is not None:
-                JtJ, Jtr = pull.normal_equations(poses, w.sum(1))  # (H, 6, 6), (H, 6)
+            w = kept if l1_floor is None else kept / np.maximum(np.abs(b), l1_floor)  # (H, P)
+            Aw = A * w[..., None]  # (H, P, 6), kept pairs only
+            AtA = Aw.transpose(0, 2, 1) @ A  # (H, 6, 6)
+            Atb = (Aw.transpose(0, 2, 1) @ b[..., None])[..., 0]  # (H, 6)
+            if pull is not None and l1_floor is not None:
+                JtJ, Jtr = pull.normal_equations(poses, kept.sum(1), l1_floor)  # (H, 6, 6), (H, 6)
                 AtA, Atb = AtA + JtJ, Atb + Jtr
             damp = STEP_DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
             x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
@@ -188,7 +197,9 @@ class Silhouette:
         return q, seen, off, (cu, cv)
 
 
-PULL_WEIGHT = 3.0  # the mask's share of the picks' alignment, against the scene points (see MaskPull)
+# the ranking cost's exchange rate (methods/refine.py): SILHOUETTE_WEIGHT 4 × tau 10 mm / radius 5 px, i.e. a
+# visible sample a pixel off the mask weighs 8 × (scene points) / (visible samples) mm of surface distance
+PULL_WEIGHT = 8.0
 PULL_MAX_PX = 10.0  # samples farther off the mask are not pulled (a wrong pose, not a drift)
 
 
@@ -201,12 +212,14 @@ class MaskPull:
     along itself, the sensor's edges pull): on the 260 real YCB-V instances, ICP from the GT pose moved the
     picks' silhouettes enough that a flipped pose ranked first. Each visible sample whose pixel is off the
     mask (by at most ``max_px``) adds a residual: the camera-frame x, y from its projection to the centre of
-    the nearest mask pixel, at its depth, weighted ``weight`` × (scene points kept) / (visible samples), so
-    the mask counts like the depth whatever the sample and point counts. Aiming at pixel centres draws the
-    silhouette up to a pixel inside the mask's edge (~1 mm at 0.7 m on a clean render); aiming half a pixel
-    short measured 0.02 lower on YCB-V. Pulling the 3 picks this way, in place of a final depth-only ICP,
-    raised DCP-MN+ICP's AR there from 0.696 to 0.740 and that of ICP from the 24 hypotheses from 0.681 to
-    0.753 (docs/EXPERIMENTS.md).
+    the nearest mask pixel, at its depth. Like the scene points' distances it is weighed as an L1 cost
+    (iteratively reweighted, pixels below the floor count as the floor), ``weight`` × (scene points kept) /
+    (visible samples) mm per pixel, the ranking cost's own exchange rate, so the alignment lowers what the
+    picks are then ranked by. Aiming at pixel centres draws the silhouette up to a pixel inside the mask's
+    edge (~1 mm at 0.7 m on a clean render); aiming half a pixel short measured 0.02 lower on YCB-V. Pulling
+    the 3 picks, in place of a final depth-only ICP, raised DCP-MN+ICP's AR there from 0.696 to 0.740 and
+    that of ICP from the 24 hypotheses from 0.681 to 0.753; weighing depth and mask as L1 costs then gave
+    +0.013, +0.017 and PPF+ICP +0.021 (docs/EXPERIMENTS.md).
     """
 
     silhouette: Silhouette
@@ -215,9 +228,12 @@ class MaskPull:
     weight: float = PULL_WEIGHT
     max_px: float = PULL_MAX_PX
 
-    def normal_equations(self, poses: np.ndarray, kept: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def normal_equations(
+        self, poses: np.ndarray, kept: np.ndarray, floor_px: float
+    ) -> tuple[np.ndarray, np.ndarray]:
         """JᵀWJ (H, 6, 6) and JᵀWr (H, 6) of the off-mask residuals in align_batch's step x = [ω, v]
-        (a scene point q in the model frame moves to dR q + v), with ``kept`` (H,) scene points per pose."""
+        (a scene point q in the model frame moves to dR q + v), with ``kept`` (H,) scene points per pose;
+        each sample weighs 1 / max(its px off the mask, ``floor_px``) (one IRLS step of an L1 cost)."""
         H = len(poses)
         JtJ, Jtr = np.zeros((H, 6, 6)), np.zeros((H, 6))
         if self.silhouette.empty:
@@ -239,7 +255,10 @@ class MaskPull:
         m_x -= m_x.transpose(0, 2, 1)
         J = np.concatenate([R @ m_x, -R], axis=-1)[:, :2]  # (Q, 2, 6): image-plane rows only
         n_vis = np.maximum(seen.sum(1), 1)  # (H,)
-        wq = (self.weight * np.maximum(kept, 1) / n_vis)[h]  # (Q,)
-        np.add.at(JtJ, h, np.einsum("qak,qal->qkl", J * wq[:, None, None], J))
-        np.add.at(Jtr, h, np.einsum("qak,qa->qk", J * wq[:, None, None], r))
+        per_px = (self.weight * np.maximum(kept, 1) / n_vis)[h]  # (Q,) mm of surface distance per px
+        # L1 in px of a residual in mm: Σ c·|gap| ≈ Σ c (f/z)² r² / |gap|
+        px = np.maximum(np.linalg.norm(gap, axis=1), floor_px)  # (Q,) px off, floored
+        wq = per_px[:, None] * (f / z[:, None]) ** 2 / px[:, None]  # (Q, 2) per image-plane row
+        np.add.at(JtJ, h, np.einsum("qak,qal->qkl", J * wq[..., None], J))
+        np.add.at(Jtr, h, np.einsum("qak,qa->qk", J * wq[..., None], r))
         return JtJ, Jtr
