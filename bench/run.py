@@ -317,7 +317,7 @@ def test_sets(work: Path, synth: Path, mode: Mode) -> list[TestSet]:
         used = keys[::step][: mode.ycbv_images] if mode.ycbv_images else keys
         sets.append(TestSet("YCB-V (real)", ds, "train_real", True, set(used)))
     ds = BopDataset(synth, "synth")
-    sets.append(TestSet("Synthetic (held-out test split)", ds, "test", False, None, set()))
+    sets.append(TestSet("Synthetic (held-out test split)", ds, "test", False))
     return sets
 
 
