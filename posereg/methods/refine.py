@@ -17,9 +17,10 @@
 3. **Fine**: the best ``keep`` get the same point-to-plane ICP on all scene points with exact nearest
    samples (a KD-tree built once per object) at ``max_distance_mm``, and, when the view is known, the
    model's visible samples that fall off the instance mask are pulled back onto it in the same steps
-   (:class:`~posereg.methods.verify.MaskPull`); the best of them by the same ranking is the pose. Without
-   a view, it then gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh
-   normals, ``mode``) at half that distance.
+   (:class:`~posereg.methods.verify.MaskPull`), depth and mask both weighed as L1 costs at the ranking's
+   exchange rate (``L1_FLOOR``); the best of them by the same ranking is the pose. Without a view, it then
+   gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals, ``mode``)
+   at half that distance.
 
 Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
 The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
@@ -35,6 +36,9 @@ distances cannot see a pose that fits the visible points but puts the rest of th
 saw something else, the silhouette term does (YCB-V AR 0.501 → 0.555 when it came). Depth-only ICP then
 let the picks drift where depth and mask disagree by a few pixels, and a flipped pose often ranked above the
 drifted right one: pulling the picks onto the mask as well raised YCB-V AR from 0.696 to 0.740 (DCP-MN+ICP).
+Least squares still let the few far pairs (mask-edge pixels, a neighbour) raise the very cost the picks are
+ranked by; reweighing them as L1 costs gave +0.008 to +0.024 on YCB-V across DCP-MN, PPF and ICP from 24
+hypotheses (docs/EXPERIMENTS.md, session 10).
 """
 
 from __future__ import annotations
