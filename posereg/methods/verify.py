@@ -219,7 +219,7 @@ class MaskPull:
     edge (~1 mm at 0.7 m on a clean render); aiming half a pixel short measured 0.02 lower on YCB-V. Pulling
     the 3 picks, in place of a final depth-only ICP, raised DCP-MN+ICP's AR there from 0.696 to 0.740 and
     that of ICP from the 24 hypotheses from 0.681 to 0.753; weighing depth and mask as L1 costs then gave
-    +0.013, +0.017 and PPF+ICP +0.021 (docs/EXPERIMENTS.md).
+    +0.008, +0.017 and PPF+ICP +0.024 (docs/EXPERIMENTS.md).
     """
 
     silhouette: Silhouette
