@@ -307,9 +307,7 @@ def _image_keys(ds: BopDataset, split: str, all_instances: bool) -> list[tuple[i
 def test_sets(work: Path, synth: Path, mode: Mode) -> list[TestSet]:
     sets = []
     if LMO.is_dir():
-        ds = BopDataset(LMO, "lmo")
-        keys = _image_keys(ds, "test", False)
-        sets.append(TestSet("LM-O (real, 1 frame)", ds, "test", False))
+        sets.append(TestSet("LM-O (real, 1 frame)", BopDataset(LMO, "lmo"), "test", False))
     if YCBV.is_dir():
         ds = BopDataset(YCBV, "ycbv")
         keys = _image_keys(ds, "train_real", True)
