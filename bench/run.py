@@ -344,7 +344,7 @@ def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) 
 
 def run_method(
     name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, images: set[tuple[int, int]] | None, seed: int
-) -> tuple[Row, list[Estimate]] | None:
+) -> Row | None:
     """Export ``name`` on ``ts`` (restricted to ``images``) and evaluate it."""
     from posereg.methods.registry import make_method
     from posereg.metrics import evaluate
@@ -397,7 +397,7 @@ def run_method(
         row.pred_matches = statistics.mean(m for m, _ in matches)
         row.true_inliers = statistics.mean(i for _, i in matches)
     log(f"  {name:16s} AR {_f(scores.overall.get('ar'))}  ms {_f(ms, 0)}  failures {row.failures}")
-    return row, ests
+    return row
 
 
 # --- report --------------------------------------------------------------------------------------
@@ -488,7 +488,7 @@ def targets_met(
             d = ar_difference(a.scores, b.scores)
         except PoseregError as e:
             return f"no paired interval: {e}"
-        return f"paired difference {d.value:+.3f}, 95 % interval [{d.low:+.3f}, {d.high:+.3f}]: {d.verdict}"
+        return f"paired difference {d.value:+.3f}, 95 % interval {d.signed(bounds_only=True)}: {d.verdict}"
 
     def network_adds(where: str, by: dict[str, Row]) -> None:
         ours, bare = by.get("dcp-mn+icp"), by.get(NO_NETWORK_ROW)
@@ -755,12 +755,12 @@ def main(argv: list[str] | None = None) -> int:
         log(f"test set {ts.name}")
         rows = []
         for name in names:
-            done = run_method(name, ts, ckpts, work, ts.images, args.seed)
-            if done is None:
+            row = run_method(name, ts, ckpts, work, ts.images, args.seed)
+            if row is None:
                 continue
-            rows.append(done[0])
+            rows.append(row)
             if ts.dataset.name == "ycbv":
-                timing[name] = done[0].ms_per_instance
+                timing[name] = row.ms_per_instance
         tables[ts.name] = rows
     ablation: list[Row] = []
     log("ablations")
@@ -770,9 +770,9 @@ def main(argv: list[str] | None = None) -> int:
             ablation.append(synthetic[name])
             continue
         if name.removesuffix("+icp") in ckpts:
-            done = run_method(name, sets[-1], ckpts, work, None, args.seed)
-            if done is not None:
-                ablation.append(done[0])
+            row = run_method(name, sets[-1], ckpts, work, None, args.seed)
+            if row is not None:
+                ablation.append(row)
     argv = sys.argv[1:] if argv is None else argv
     make = {
         ("--out", "BENCHMARKS.md"): "make bench",

@@ -64,8 +64,7 @@ def _intervals(all_scores: list[Scores], draws: int, seed: int) -> dict[str, dic
                 line += f"  (no paired difference: {e})"
             else:
                 out[s.method][f"ar_minus_{first.method}"] = d
-                interval = f"{d.value:+.3f} [{d.low:+.3f}, {d.high:+.3f}]"
-                line += f"  − {first.method}: {interval} ({d.verdict}, paired)"
+                line += f"  − {first.method}: {d.signed()} ({d.verdict}, paired)"
         console.print(line, highlight=False, soft_wrap=True)
     return out
 

@@ -37,6 +37,11 @@ class Interval:
     def __str__(self) -> str:
         return f"{self.value:.3f} [{self.low:.3f}, {self.high:.3f}]"
 
+    def signed(self, bounds_only: bool = False) -> str:
+        """A difference as text, signs shown: '+0.013 [-0.002, +0.029]' (or just the bracket)."""
+        bounds = f"[{self.low:+.3f}, {self.high:+.3f}]"
+        return bounds if bounds_only else f"{self.value:+.3f} {bounds}"
+
     @property
     def verdict(self) -> str:
         """What a paired difference says: 'ahead' or 'behind' when its interval excludes 0."""
