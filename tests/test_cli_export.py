@@ -58,6 +58,8 @@ def test_export_to_a_file_with_refinement(tiny_root, tmp_path, capsys):
         (["--split", "val"], "split 'val' not found"),
         (["--method", "sift"], "unknown method 'sift'"),
         (["--method", "dcp-mn"], "needs a trained checkpoint"),
+        (["--method", "icp", "--icp-keep", "4"], "--icp-keep applies to ICP refinement: add --icp"),
+        (["--method", "icp+icp", "--icp-keep", "0"], "--icp-keep must be >= 1, got 0"),
     ],
 )
 def test_export_user_errors_exit_2(tiny_root, tmp_path, capsys, extra, problem):

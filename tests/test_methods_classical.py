@@ -20,7 +20,7 @@ from posereg.methods.fgr import FGRMethod
 from posereg.methods.fpfh import FPFHParams
 from posereg.methods.icp import ICPMethod
 from posereg.methods.ransac import RANSACMethod
-from posereg.methods.refine import Refined
+from posereg.methods.refine import KEEP, Refined
 from posereg.methods.registry import METHODS, make_method
 from posereg.synth.objects import make_object
 
@@ -283,6 +283,15 @@ def test_registry_rejects_bad_requests(tmp_path):
     with pytest.raises(PoseregError, match="--icp-candidates must be >= 1, got 0"):
         make_method("ransac+icp", icp_candidates=0)
     assert make_method("ransac+icp", icp_candidates=5).candidates == 5
+    with pytest.raises(PoseregError, match="--icp-keep must be >= 1, got 0"):
+        make_method("ransac+icp", icp_keep=0)
+    with pytest.raises(PoseregError, match="--icp-keep applies to ICP refinement: add --icp"):
+        make_method("ransac", icp_keep=4)
+    with pytest.raises(PoseregError, match="--icp-candidates applies to ICP refinement"):
+        make_method("ransac", icp_candidates=4)
+    assert make_method("ransac+icp", icp_keep=6).keep == 6
+    assert make_method("ransac", icp="plane", icp_keep=2).keep == 2
+    assert make_method("ransac+icp").keep == KEEP
     assert make_method("ransac+icp").candidates == 24  # the base default (PPF: its first 24 pose clusters)
     assert make_method("icp+icp", hypotheses=24).candidates == 24
 

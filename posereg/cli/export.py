@@ -56,6 +56,7 @@ def bop_export(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_candidates: mo.ICPCandidates = None,
+    icp_keep: mo.ICPKeep = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",
@@ -71,7 +72,7 @@ def bop_export(
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
     meth = mo.MethodOptions(
-        method, checkpoint, icp, icp_candidates, hypotheses, device, precision, threads, seed
+        method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
     ).build()
     out_csv = Path(out)
     if out.endswith(("/", os.sep)) or out_csv.is_dir():

@@ -31,6 +31,14 @@ ICPCandidates = Annotated[
         "hypothesis, then the hypotheses: up to 48; icp: its 24 starts; PPF: its first 24 pose clusters).",
     ),
 ]
+ICPKeep = Annotated[
+    int | None,
+    typer.Option(
+        "--icp-keep",
+        help=f"With --icp: refine the K best coarse fits on every scene point (default {KEEP}). 6 cost "
+        "~10 ms more per instance and moved AR by +0.01 to +0.03 on real YCB-V, -0.01 to -0.02 on synthetic.",
+    ),
+]
 Hypotheses = Annotated[
     int | None, typer.Option("--hypotheses", help="Learned methods and icp: 1 or 24 rotation hypotheses.")
 ]
@@ -55,6 +63,7 @@ class MethodOptions:
     checkpoint: Path | None
     icp: bool
     icp_candidates: int | None
+    icp_keep: int | None
     hypotheses: int | None
     device: str
     precision: str
@@ -72,6 +81,7 @@ class MethodOptions:
             checkpoint=self.checkpoint,
             icp="point" if self.icp else None,  # with a mask, the mask-aware alignment is the last stage
             icp_candidates=self.icp_candidates,
+            icp_keep=self.icp_keep,
             device=self.device,
             seed=self.seed,
             **learned,

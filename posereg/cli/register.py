@@ -103,6 +103,7 @@ def register(
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
     icp_candidates: mo.ICPCandidates = None,
+    icp_keep: mo.ICPKeep = None,
     hypotheses: mo.Hypotheses = None,
     device: mo.Device = "auto",
     precision: mo.Precision = "auto",
@@ -129,7 +130,7 @@ def register(
             f"image is {image.shape[1]}x{image.shape[0]}, depth is {depth_mm.shape[1]}x{depth_mm.shape[0]}",
         )
     meth = mo.MethodOptions(
-        method, checkpoint, icp, icp_candidates, hypotheses, device, precision, threads, seed
+        method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
     ).build()
     where = f"{mask}"
     res = estimate_pose(

@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posereg.errors import PoseregError, input_error
 from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import ICP_MODES, Refined
+from posereg.methods.refine import ICP_MODES, KEEP, Refined
 
 CLASSICAL = ("icp", "fgr", "ransac", "ppf")
 LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
@@ -62,6 +62,7 @@ def make_method(
     device: str = "auto",
     seed: int = 0,
     icp_candidates: int | None = None,
+    icp_keep: int | None = None,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally ICP-refined.
@@ -69,7 +70,9 @@ def make_method(
     name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
     checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
     method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: the
-    method's ``default_candidates``, e.g. a learned method's 24 network poses and its 24 hypotheses).
+    method's ``default_candidates``, e.g. a learned method's 24 network poses and its 24 hypotheses);
+    icp_keep: how many of them, best-ranked after the coarse alignment, are refined on every scene point
+    (default :data:`~posereg.methods.refine.KEEP`; more buys accuracy for time, docs/EXPERIMENTS.md).
     opts: learned-method options (hypotheses, batch_size, threads, precision);
     ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
     """
@@ -78,8 +81,11 @@ def make_method(
         icp = icp or "point"
     if icp is not None and icp not in ICP_MODES:
         raise PoseregError(f"--icp must be one of {', '.join(ICP_MODES)}, got {icp!r}")
-    if icp_candidates is not None and icp_candidates < 1:
-        raise PoseregError(f"--icp-candidates must be >= 1, got {icp_candidates}")
+    for flag, value in (("--icp-candidates", icp_candidates), ("--icp-keep", icp_keep)):
+        if value is not None and value < 1:
+            raise PoseregError(f"{flag} must be >= 1, got {value}")
+        if value is not None and icp is None:
+            raise PoseregError(f"{flag} applies to ICP refinement: add --icp (or name the method {name}+icp)")
     opts = {k: v for k, v in opts.items() if v is not None}
     if base in LEARNED:
         method = _learned(base, checkpoint, device, seed, opts)
@@ -97,4 +103,6 @@ def make_method(
         method = _learned("checkpoint", base, device, seed, opts)
     else:
         raise PoseregError(f"unknown method {base!r}; choose one of {', '.join(METHODS)} (optionally +icp)")
-    return Refined(method, mode=icp, candidates=icp_candidates) if icp is not None else method
+    if icp is None:
+        return method
+    return Refined(method, mode=icp, candidates=icp_candidates, keep=KEEP if icp_keep is None else icp_keep)
