@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> None:
     t0 = time.perf_counter()
     rows = []
     for name in [*args.baseline, *(n for c in ckpts for n in (c, f"{c}+icp"))]:
-        row = run_method(name, ts, ckpts, args.work, ts.images, args.seed)
+        row = run_method(name, ts, ckpts, args.work, args.seed)
         if row is not None:
             rows.append(row)
     n = rows[0].n_targets if rows else 0

@@ -342,10 +342,8 @@ def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) 
     return path
 
 
-def run_method(
-    name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, images: set[tuple[int, int]] | None, seed: int
-) -> Row | None:
-    """Export ``name`` on ``ts`` (restricted to ``images``) and evaluate it."""
+def run_method(name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, seed: int) -> Row | None:
+    """Export ``name`` on ``ts`` (restricted to ``ts.images``) and evaluate it."""
     from posereg.methods.registry import make_method
     from posereg.metrics import evaluate
     from posereg.pipeline import export_dataset
@@ -355,7 +353,7 @@ def run_method(
     out_dir = work / "results" / tag
     out_dir.mkdir(parents=True, exist_ok=True)
     csv = out_dir / f"{name.replace('+', '-')}_{ts.dataset.name}-{ts.split}.csv"
-    targets = _targets_file(ts, images, out_dir / f"targets-{tag}.json")
+    targets = _targets_file(ts, ts.images, out_dir / f"targets-{tag}.json")
     try:
         if base in ckpts:
             icp = "point" if name.endswith("+icp") else None
@@ -755,7 +753,7 @@ def main(argv: list[str] | None = None) -> int:
         log(f"test set {ts.name}")
         rows = []
         for name in names:
-            row = run_method(name, ts, ckpts, work, ts.images, args.seed)
+            row = run_method(name, ts, ckpts, work, args.seed)
             if row is None:
                 continue
             rows.append(row)
@@ -770,7 +768,7 @@ def main(argv: list[str] | None = None) -> int:
             ablation.append(synthetic[name])
             continue
         if name.removesuffix("+icp") in ckpts:
-            row = run_method(name, sets[-1], ckpts, work, None, args.seed)
+            row = run_method(name, sets[-1], ckpts, work, args.seed)
             if row is not None:
                 ablation.append(row)
     argv = sys.argv[1:] if argv is None else argv

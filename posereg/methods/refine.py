@@ -78,11 +78,12 @@ class Refined(RegistrationMethod):
         max_iterations: int = 30,
         surface: SurfaceParams = SurfaceParams(),
         candidates: int | None = None,
-        keep: int = KEEP,
+        keep: int | None = None,
     ):
         if mode not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
         candidates = method.default_candidates if candidates is None else candidates
+        keep = KEEP if keep is None else keep
         if candidates < 1 or keep < 1:
             raise ValueError(f"candidates and keep must be at least 1, got {candidates}, {keep}")
         self.candidates = int(candidates)

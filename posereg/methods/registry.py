@@ -10,7 +10,7 @@ from pathlib import Path
 
 from posereg.errors import PoseregError, input_error
 from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import ICP_MODES, KEEP, Refined
+from posereg.methods.refine import ICP_MODES, Refined
 
 CLASSICAL = ("icp", "fgr", "ransac", "ppf")
 LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
@@ -103,6 +103,4 @@ def make_method(
         method = _learned("checkpoint", base, device, seed, opts)
     else:
         raise PoseregError(f"unknown method {base!r}; choose one of {', '.join(METHODS)} (optionally +icp)")
-    if icp is None:
-        return method
-    return Refined(method, mode=icp, candidates=icp_candidates, keep=KEEP if icp_keep is None else icp_keep)
+    return Refined(method, mode=icp, candidates=icp_candidates, keep=icp_keep) if icp is not None else method
