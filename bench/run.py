@@ -99,7 +99,21 @@ NETWORKS = (  # the long runs first, so they start first
 CLASSICAL_ROWS = ("icp", "fgr+icp", "ransac+icp", "ppf+icp")
 # the learned +icp rows without their network: ICP from the same 24 rotation hypotheses, the same verification
 NO_NETWORK_ROW = "icp24+icp"
-LEARNED_ROWS = ("dcp-mn", "dcp-mn+icp", "idam-mn", "idam-mn+icp", "idam-fpfh", "idam-fpfh+icp")
+# SHIPPED: the package's own weights (posereg/weights); PROCEDURAL: a variant trained on procedural objects
+# only (given with --checkpoint dcp-mn-procedural=PATH), to say how it does on real objects it never saw
+SHIPPED, PROCEDURAL = "dcp-mn-shipped", "dcp-mn-procedural"
+LEARNED_ROWS = (
+    "dcp-mn",
+    "dcp-mn+icp",
+    SHIPPED,
+    f"{SHIPPED}+icp",
+    PROCEDURAL,
+    f"{PROCEDURAL}+icp",
+    "idam-mn",
+    "idam-mn+icp",
+    "idam-fpfh",
+    "idam-fpfh+icp",
+)
 # Table 5 (Match Normalization) at the main budget; Table 4 (NLL vs SVD loss) at the other networks' budget
 ABLATION_ROWS = (
     "dcp-mn",
@@ -503,6 +517,22 @@ def targets_met(
             versus(name, {r.method: r for r in rows}, list(CLASSICAL_ROWS))
     for name, rows in tables.items():
         network_adds(name, {r.method: r for r in rows})
+    for name, rows in tables.items():
+        by_name = {r.method: r for r in rows}
+        alone, full = by_name.get(SHIPPED), by_name.get(f"{SHIPPED}+icp")
+        floor = {"ycbv": 0.45, "lmo": 0.60}.get(name.split()[0].lower().replace("-", ""))
+        if alone is not None and floor is not None and ar(alone) is not None:
+            out.append(
+                f"- {name}: the shipped DCP-MN alone AR {_f(ar(alone))} (target ≥ {floor:.2f}) → "
+                f"{'met' if ar(alone) >= floor else 'NOT met'}"
+            )
+        for rival in (NO_NETWORK_ROW, "ppf+icp"):
+            other = by_name.get(rival)
+            if full is not None and other is not None and "real" in name:
+                out.append(
+                    f"- {name}: {SHIPPED}+icp {_f(ar(full))} vs {rival} {_f(ar(other))} "
+                    f"({paired(full, other)})"
+                )
     by = {r.method: r for r in ablation}
     mn, bn = by.get("dcp-mn"), by.get("dcp-bn")
     if mn and bn and mn.true_inliers is not None and bn.true_inliers is not None:
@@ -528,8 +558,16 @@ def targets_met(
             f"- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) vs RANSAC+ICP: "
             f"{table_text} → {'met' if a < b else 'NOT met'}"
         )
+    shipped_rounds = SPEED_LINE.search(speed.get(SHIPPED_SPEED_TITLE, ""))
+    if shipped_rounds:
+        ours, theirs = float(shipped_rounds["ours"]), float(shipped_rounds["theirs"])
+        out.append(
+            f"- per-instance time on YCB-V, the shipped DCP-MN+ICP (24 hypotheses) {ours:.0f} ms vs "
+            f"RANSAC+ICP {theirs:.0f} ms (ratio {ours / theirs:.2f}, alternating rounds) → "
+            f"{'met' if ours <= theirs else 'NOT met'}"
+        )
     for title, text in speed.items():
-        if title == CPU_SPEED_TITLE:
+        if title in (CPU_SPEED_TITLE, SHIPPED_SPEED_TITLE):
             continue
         m = SPEED_LINE.search(text)
         if m:
@@ -562,6 +600,7 @@ EXTRA_SECTIONS = (
 
 
 CPU_SPEED_TITLE = "Speed: the `cpu` DCP-MN (24 hypotheses) vs RANSAC+ICP — YCB-V (alternating rounds)"
+SHIPPED_SPEED_TITLE = "Speed: the shipped DCP-MN (24 hypotheses) vs RANSAC+ICP — YCB-V (alternating rounds)"
 
 
 def cpu_speed_args(checkpoint: Path, mode: Mode) -> list[str]:
@@ -614,9 +653,16 @@ def write_report(
     if checkpoints and "dcp-mn" in checkpoints and YCBV.is_dir():
         args = cpu_speed_args(checkpoints["dcp-mn"], mode)
         sections.insert(0, (CPU_SPEED_TITLE, "bench/bench_speed.py", args))
+    if checkpoints and SHIPPED in checkpoints and YCBV.is_dir():
+        args = cpu_speed_args(checkpoints[SHIPPED], mode)
+        sections.insert(0, (SHIPPED_SPEED_TITLE, "bench/bench_speed.py", args))
     extras = {title: _run_script(script, extra) for title, script, extra in sections}
     total = time.perf_counter() - started  # the whole run, these sections included
-    speed = {t: text for t, text in extras.items() if t.startswith((SPEED_TITLE, CPU_SPEED_TITLE))}
+    speed = {
+        t: text
+        for t, text in extras.items()
+        if t.startswith((SPEED_TITLE, CPU_SPEED_TITLE, SHIPPED_SPEED_TITLE))
+    }
     reading = "<!-- reading -->\n_(no reading yet)_\n<!-- /reading -->"
     if path.is_file():
         text = path.read_text()
@@ -730,6 +776,11 @@ def main(argv: list[str] | None = None) -> int:
     wanted = set(args.networks.split(","))
     given = dict(c.split("=", 1) for c in args.checkpoint)
     ckpts: dict[str, Path] = {k: Path(v) for k, v in given.items()}
+    from posereg.weights import shipped_checkpoint
+
+    shipped = shipped_checkpoint("dcp-mn")
+    if shipped is not None:
+        ckpts.setdefault(SHIPPED, shipped)
     train_info: dict[str, dict] = {}
     for name, path in ckpts.items():  # a given checkpoint's own training summary, when it lies beside it
         summary = path.parent / "summary.json"

@@ -15,11 +15,24 @@ from posereg.methods.base import RegistrationMethod
 from posereg.methods.refine import KEEP
 
 Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
-Checkpoint = Annotated[Path | None, typer.Option("--checkpoint", help="Learned methods: RUN_DIR/best.pt.")]
+Checkpoint = Annotated[
+    Path | None,
+    typer.Option(
+        "--checkpoint", help="Learned methods: RUN_DIR/best.pt (default: the shipped dcp-mn weights)."
+    ),
+]
 UseICP = Annotated[
     bool,
     typer.Option(
         "--icp", help="Verify and refine with ICP (point-to-plane to the model and onto the mask, 40→20 mm)."
+    ),
+]
+UseICPByDefault = Annotated[
+    bool,
+    typer.Option(
+        "--icp/--no-icp",
+        help="Verify and refine with ICP (point-to-plane to the model and onto the mask, 40→20 mm); "
+        "--no-icp: the method's own pose.",
     ),
 ]
 ICPCandidates = Annotated[
@@ -40,7 +53,12 @@ ICPKeep = Annotated[
     ),
 ]
 Hypotheses = Annotated[
-    int | None, typer.Option("--hypotheses", help="Learned methods and icp: 1 or 24 rotation hypotheses.")
+    int | None,
+    typer.Option(
+        "--hypotheses",
+        help="Learned methods and icp: 1 or 24 rotation hypotheses (learned default: 24 for a network "
+        "trained on a limited rotation range, as the shipped one, else 1).",
+    ),
 ]
 Device = Annotated[str, typer.Option("--device", help="Learned methods: auto | cpu | cuda.")]
 Precision = Annotated[

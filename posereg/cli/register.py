@@ -1,7 +1,9 @@
 """``posereg register``: the pose of one object in one frame (depth + mask + model + intrinsics).
 
 posereg register DEPTH.png MASK.png MODEL.ply (--K fx,fy,cx,cy | --camera scene_camera.json[:IM_ID])
-    [--depth-scale S] [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--icp]
+    [--depth-scale S] [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--no-icp]
+
+With no --method / --checkpoint it runs the shipped DCP-MN weights, 24 rotation hypotheses and ICP.
     [--init pose.json] [--out pose.json] [--overlay out.png] [--rgb RGB.png]
 """
 
@@ -101,7 +103,7 @@ def register(
     ),
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
-    icp: mo.UseICP = False,
+    icp: mo.UseICPByDefault = True,
     icp_candidates: mo.ICPCandidates = None,
     icp_keep: mo.ICPKeep = None,
     hypotheses: mo.Hypotheses = None,

@@ -1,6 +1,7 @@
-"""``posereg train``: train a registration network on a prepare cache (or a BOP root, cached on the fly).
+"""``posereg train``: train a network on a prepare cache, a BOP root, or pairs rendered on the fly.
 
     posereg train --data CACHE|BOP_ROOT --model dcp-mn --preset tiny|cpu|paper --out RUN_DIR [options]
+    posereg train --render MODELS|BOP_ROOT [--render ...] [--procedural N] --preset long --out RUN_DIR
 
 Writes RUN_DIR/{last.pt, best.pt, metrics.jsonl, metrics.csv, config.json, summary.json}; a BOP root is
 first turned into RUN_DIR/cache with :func:`posereg.data.prepare.build_cache` (reused on ``--resume``).
@@ -25,6 +26,7 @@ from rich.table import Table
 
 from posereg.cli.app import app, console
 from posereg.data.cache import PairCache, load_cache
+from posereg.data.rendered import OnlineData
 from posereg.errors import input_error
 
 
@@ -58,9 +60,67 @@ def _load_data(data: Path, out: Path, split: str | None, n_target: int, seed: in
     return cache
 
 
+def _online(render: list[Path], procedural: int) -> OnlineData:
+    """Models folders (obj_*.ply) or BOP roots (their models/) to render pairs of, plus procedural objects."""
+    from posereg.data.rendered import RenderSpec
+    from posereg.synth.writer import load_models
+
+    models, sources = [], []
+    for r in render:
+        folder = r / "models" if (r / "models").is_dir() else r
+        if not folder.is_dir():
+            raise input_error(r, "not found (expected a models folder with obj_NNNNNN.ply or a BOP root)")
+        models += load_models(folder)
+        sources.append(str(folder))
+    if procedural < 0:
+        raise input_error(None, f"--procedural must be ≥ 0, got {procedural}")
+    if procedural == 0 and not models:
+        raise input_error(None, "--procedural 0 needs at least one --render models folder")
+    return OnlineData(models, RenderSpec(n_procedural=procedural), sources)
+
+
+def _check_data(check: Path, out: Path, n_target: int, seed: int) -> PairCache:
+    """A cache folder as it is; a BOP root's test split (or its first) prepared once into OUT/check."""
+    if (check / "meta.json").is_file():
+        return load_cache(check)
+    cache_dir = out / "check"
+    if (cache_dir / "meta.json").is_file():
+        return load_cache(cache_dir)
+    if not (check / "models").is_dir():
+        raise input_error(check, "neither a posereg cache (meta.json) nor a BOP root (models/)")
+    from posereg.bop.dataset import BopDataset
+    from posereg.data.cache import save_cache
+    from posereg.data.prepare import build_cache
+    from posereg.geometry.clouds import CloudParams
+
+    ds = BopDataset(check)
+    splits = [p.name for p in sorted(check.iterdir()) if p.is_dir() and p.name != "models"]
+    split = next((s for s in ("test", *ds.preset.train_splits) if s in splits), None)
+    if split is None:
+        raise input_error(check, "no test or training split to check on")
+    with console.status(f"preparing the check set {ds.name}/{split} into {cache_dir}"):
+        cache, _ = build_cache(ds, split, params=CloudParams(n_target=max(n_target, 1)), seed=seed)
+    if len(cache) == 0:
+        raise input_error(check, f"split {split!r} gave no usable instances to check on")
+    save_cache(cache_dir, cache)
+    return cache
+
+
 @app.command()
 def train(
-    data: Path = typer.Option(..., "--data", help="Cache folder (posereg prepare) or BOP dataset root."),
+    data: Path = typer.Option(None, "--data", help="Cache folder (posereg prepare) or BOP dataset root."),
+    render: list[Path] = typer.Option(
+        None, "--render", help="Render pairs on the fly from this models folder or BOP root (repeatable)."
+    ),
+    procedural: int = typer.Option(
+        None, "--procedural", help="With --render: procedural objects mixed in (default 1024; 0: none)."
+    ),
+    online: bool = typer.Option(
+        False, "--online", help="Render pairs on the fly from procedural objects only (no --render)."
+    ),
+    check: Path = typer.Option(
+        None, "--check", help="Also score this cache or BOP root (e.g. real frames) at every validation."
+    ),
     model: str = typer.Option("dcp-mn", "--model", help="Network type: dcp-mn | idam-mn | idam-fpfh."),
     preset: str = typer.Option("cpu", "--preset", help="tiny | cpu | paper (see posereg.training.presets)."),
     out: Path = typer.Option(..., "--out", help="Run folder (checkpoints, metrics)."),
@@ -72,6 +132,7 @@ def train(
         None, "--batch-size", help="Override the preset's batch size (per process)."
     ),
     lr: float = typer.Option(None, "--lr", help="Override the preset's learning rate."),
+    lr_schedule: str = typer.Option(None, "--lr-schedule", help="constant | cosine (to 5 % at the end)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda."),
     seed: int = typer.Option(0, "--seed", help="Seed (weights, data stream, validation split)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
@@ -107,9 +168,20 @@ def train(
         lr=lr,
         seed=seed,
         fpfh_radii=radii,
+        lr_schedule=lr_schedule,
     )
     main_rank = int(os.environ.get("RANK", "0")) == 0
-    cache = _load_data(data, out, split, config.model.n_target, seed, workers)
+    if (data is not None) == bool(render or online):
+        raise input_error(
+            None, "give either --data (a cache or BOP root) or --render/--online (pairs rendered)"
+        )
+    if procedural is not None and not render:
+        raise input_error(None, "--procedural goes with --render")
+    if data is not None:
+        source: PairCache | OnlineData = _load_data(data, out, split, config.model.n_target, seed, workers)
+    else:
+        source = _online(render or [], 1024 if procedural is None else procedural)
+    check_cache = _check_data(check, out, config.model.n_target, seed) if check is not None else None
     progress = Progress(
         TextColumn("[bold]train[/]"),
         BarColumn(),
@@ -131,10 +203,12 @@ def train(
                 v = d["val"]
                 info += f" | val recall {v.get('val_inlier_recall', 0.0):.2f}"
                 info += f" rot {v['val_rot_median']:.1f}° ok@10° {v['val_acc10']:.2f}"
+                if "check_rot_median" in v:
+                    info += f" | check rot {v['check_rot_median']:.1f}° ok@10° {v['check_acc10']:.2f}"
             progress.update(task, completed=d["step"], info=info)
 
         result = run_training(
-            cache,
+            source,
             config,
             out,
             device=device,
@@ -143,6 +217,7 @@ def train(
             workers=workers,
             max_seconds=max_minutes * 60 if max_minutes else None,
             callback=on_step,
+            check=check_cache,
         )
     if not main_rank:
         return
@@ -152,6 +227,7 @@ def train(
     table.add_row("steps", str(result.step))
     table.add_row("skipped (non-finite) steps", str(result.skipped_steps))
     table.add_row("throughput", f"{result.samples_per_s:.1f} samples/s")
+    table.add_row("waiting on data", f"{result.data_wait_fraction:.1%} of the training time")
     if result.best:
         b = result.best
         table.add_row("best step", str(b["step"]))

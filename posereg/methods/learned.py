@@ -103,7 +103,7 @@ class LearnedMethod(RegistrationMethod):
         self,
         checkpoint: Path,
         device: str = "auto",
-        hypotheses: int = 1,
+        hypotheses: int | None = None,
         batch_size: int = 48,
         seed: int = 0,
         threads: int | None = None,
@@ -116,6 +116,9 @@ class LearnedMethod(RegistrationMethod):
         self.name = self.config.model
         self.precision = resolve_precision(precision, self.device)
         set_inference_precision(self.model, self.precision)
+        if hypotheses is None:  # a network trained on a limited range covers SO(3) through the 24 hypotheses
+            trained = info.get("train_config", {}).get("rotation", {}).get("end", 180.0)
+            hypotheses = 24 if float(trained) < 180.0 else 1
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
         self.default_candidates = 2 * len(self.rotations)  # the network's poses, then the hypotheses
         self.batch_size = max(1, int(batch_size))

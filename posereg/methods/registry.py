@@ -40,7 +40,13 @@ def _learned(
     name: str, checkpoint: str | Path | None, device: str, seed: int, opts: dict
 ) -> RegistrationMethod:
     if checkpoint is None:
-        raise PoseregError(f"method {name} needs a trained checkpoint: --checkpoint RUN_DIR/best.pt")
+        from posereg.weights import shipped_checkpoint
+
+        checkpoint = shipped_checkpoint(name)
+    if checkpoint is None:
+        raise PoseregError(
+            f"method {name} needs a trained checkpoint (none ships for it): --checkpoint RUN_DIR/best.pt"
+        )
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise input_error(checkpoint, "checkpoint not found")

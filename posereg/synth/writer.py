@@ -139,10 +139,15 @@ def _distractor(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float
     return np.asarray(m.vertices), np.asarray(m.faces), float(r), float(h)
 
 
-def _sample_scene(models: Sequence[Model], rng: np.random.Generator):
-    """One tabletop: (object indices, objects, distractors, plane, camera R_w2c, t_w2c)."""
-    k = int(min(len(models), rng.integers(3, 6)))
-    chosen = [int(i) for i in rng.choice(len(models), size=k, replace=False)]
+def sample_scene(models: Sequence[Model], rng: np.random.Generator, all_models: bool = False):
+    """One tabletop: (object indices, objects, distractors, plane, camera R_w2c, t_w2c).
+
+    all_models: place every model, in the given order (online training pairs), instead of 3–5 at random."""
+    if all_models:
+        chosen = list(range(len(models)))
+    else:
+        k = int(min(len(models), rng.integers(3, 6)))
+        chosen = [int(i) for i in rng.choice(len(models), size=k, replace=False)]
     dist = rng.uniform(450.0, 1200.0)  # camera to the middle of the layout (LM's test range is 0.6–1.1 m)
     radius = 0.25 * dist  # layout radius: the objects stay in a 640×480 view at that distance
 
@@ -266,7 +271,7 @@ def _render_image(
 ) -> tuple[list[dict], list[dict], dict]:
     """Render, add noise, write depth/rgb/masks of one image; returns its scene_gt, scene_gt_info, camera."""
     K = renderer.K
-    chosen, objects, distractors, plane, R_w2c, t_w2c = _sample_scene(models, rng)
+    chosen, objects, distractors, plane, R_w2c, t_w2c = sample_scene(models, rng)
     placed = objects + distractors + [plane]
     meshes = [(p.vertices, p.faces) for p in placed]
     poses = [(R_w2c @ p.R, R_w2c @ p.t + t_w2c) for p in placed]  # model→camera

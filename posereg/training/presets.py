@@ -61,6 +61,8 @@ class TrainConfig:
     nll_balance: float | None = None  # None: the paper's NLL; b: pairs weighted b, bins 1 − b (losses.py)
     assign_ratio: float = 1.0 / 15.0  # GT match threshold as a fraction of the object diameter
     rotation: RotationSchedule = RotationSchedule()
+    lr_schedule: str = "constant"  # "constant" | "cosine" (from lr down to lr · lr_final at the last step)
+    lr_final: float = 0.05
     val_every: int = 250  # steps between validations (and best-checkpoint updates)
     val_size: int = 64  # held-out samples (at most; taken from the data, never trained on)
     ckpt_every: int = 50  # steps between last.pt writes
@@ -74,6 +76,8 @@ class TrainConfig:
             raise PoseregError("iterations and batch size must be ≥ 1")
         if not self.lr > 0:
             raise PoseregError(f"learning rate must be > 0 (got {self.lr})")
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise PoseregError(f"unknown learning-rate schedule {self.lr_schedule!r} (constant, cosine)")
         if self.nll_balance is not None and not 0.0 < self.nll_balance < 1.0:
             raise PoseregError(f"NLL balance must lie in (0, 1) (got {self.nll_balance})")
 
@@ -90,6 +94,18 @@ class TrainConfig:
         return cls(**d)
 
 
+# The `cpu` and `long` presets' network: a fifth of the paper's points and widths.
+PRESETS_CPU_MODEL = ModelConfig(
+    n_source=192,
+    n_target=144,
+    k=10,
+    widths=(32, 32, 64, 64),
+    emb_dims=96,
+    heads=4,
+    ff_dims=192,
+    sinkhorn_iters=20,
+)
+
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
         preset="paper",
@@ -104,22 +120,26 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     "cpu": TrainConfig(
         preset="cpu",
-        model=ModelConfig(
-            n_source=192,
-            n_target=144,
-            k=10,
-            widths=(32, 32, 64, 64),
-            emb_dims=96,
-            heads=4,
-            ff_dims=192,
-            sinkhorn_iters=20,
-        ),
+        model=PRESETS_CPU_MODEL,
         iterations=7000,
         batch_size=8,
         nll_balance=0.5,
         rotation=RotationSchedule(30.0, 70.0, 900),
         val_every=250,
         val_size=64,
+    ),
+    "long": TrainConfig(
+        preset="long",
+        model=PRESETS_CPU_MODEL,
+        iterations=14_000,
+        batch_size=8,
+        nll_balance=0.5,
+        rotation=RotationSchedule(30.0, 70.0, 900),
+        lr_schedule="cosine",
+        val_every=500,
+        val_size=128,
+        ckpt_every=100,
+        log_every=20,
     ),
     "tiny": TrainConfig(
         preset="tiny",
@@ -158,6 +178,7 @@ def make_config(
     seed: int | None = None,
     fpfh_radii: tuple[float, float] | None = None,
     nll_balance: float | None = None,
+    lr_schedule: str | None = None,
 ) -> TrainConfig:
     """A preset with the command-line overrides applied (None keeps the preset's value).
 
@@ -191,5 +212,6 @@ def make_config(
         "seed": seed,
         "loss": loss,
         "nll_balance": nll_balance,
+        "lr_schedule": lr_schedule,
     }
     return replace(base, model=m, **{k: v for k, v in over.items() if v is not None})

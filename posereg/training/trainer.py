@@ -35,11 +35,12 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Sampler
+from torch.utils.data import DataLoader, Dataset, Sampler
 
 from posereg.data.augment import RotationSchedule
 from posereg.data.cache import PairCache
 from posereg.data.pairs import PairDataset
+from posereg.data.rendered import OnlineData, RenderedPairs
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import atomic_write, write_json
 from posereg.geometry.transforms import rotation_error_deg
@@ -203,6 +204,7 @@ class TrainResult:
     skipped_steps: int
     samples_per_s: float
     seconds: float
+    data_wait_fraction: float
     best: dict | None
     last_val: dict | None
 
@@ -217,8 +219,60 @@ def _check_writable(run_dir: Path) -> None:
         raise input_error(run_dir, f"run folder is not writable ({e.strerror or e})") from None
 
 
+def _datasets(data: PairCache | OnlineData, config: TrainConfig, per_step: int) -> tuple[Dataset, Dataset]:
+    """(training stream, fixed held-out set): cache rows split once, or pairs rendered on the fly."""
+    mc = config.model
+    if isinstance(data, OnlineData):
+        common = (data.models, mc.n_source, mc.n_target, config.assign_ratio, config.rotation, config.seed)
+        train_ds = RenderedPairs(
+            *common, spec=data.spec, samples_per_step=per_step, length=config.iterations * per_step
+        )
+        return train_ds, RenderedPairs(*common, spec=data.spec, length=config.val_size, held_out=True)
+    train_rows, val_rows = split_rows(len(data), config.val_size, config.seed)
+    train_ds = PairDataset(
+        data,
+        mc.n_source,
+        mc.n_target,
+        config.assign_ratio,
+        config.rotation,
+        config.seed,
+        rows=train_rows,
+        samples_per_step=per_step,
+        length=config.iterations * per_step,
+    )
+    val_ds = PairDataset(
+        data,
+        mc.n_source,
+        mc.n_target,
+        config.assign_ratio,
+        RotationSchedule(config.rotation.end, config.rotation.end),
+        config.seed + 1,
+        rows=val_rows,
+        fixed=True,
+        length=len(val_rows),
+    )
+    return train_ds, val_ds
+
+
+def _check_dataset(check: PairCache, config: TrainConfig) -> PairDataset:
+    """Every row of a (real) check cache once, at the schedule's final angle: the curve on real data."""
+    mc = config.model
+    angle = RotationSchedule(config.rotation.end, config.rotation.end)
+    return PairDataset(
+        check, mc.n_source, mc.n_target, config.assign_ratio, angle, config.seed + 2, fixed=True
+    )
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """The rate at ``step``: constant, or cosine from ``lr`` to ``lr · lr_final`` over the run."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    f = min(max(step / max(config.iterations, 1), 0.0), 1.0)
+    return config.lr * (config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * f)))
+
+
 def train(
-    cache: PairCache,
+    data: PairCache | OnlineData,
     config: TrainConfig,
     run_dir: str | Path,
     *,
@@ -228,10 +282,13 @@ def train(
     workers: int = 0,
     max_seconds: float | None = None,
     callback: Callable[[dict], None] | None = None,
+    check: PairCache | None = None,
 ) -> TrainResult:
-    """Train ``config`` on ``cache`` into ``run_dir``; ``callback`` gets a dict after every step.
+    """Train ``config`` on ``data`` into ``run_dir``; ``callback`` gets a dict after every step.
 
-    init: a checkpoint whose weights the run starts from (ignored when ``resume`` continues a run)."""
+    data: a prepare cache, or :class:`~posereg.data.rendered.OnlineData` (pairs rendered on the fly).
+    init: a checkpoint whose weights the run starts from (ignored when ``resume`` continues a run).
+    check: a cache (e.g. real frames) also scored at every validation, logged as ``check_*``."""
     run_dir = Path(run_dir)
     dinfo = _dist_from_env()
     if dinfo.world > 1 and not dist.is_initialized():
@@ -282,40 +339,22 @@ def train(
             model, device_ids=[dev.index] if dev.type == "cuda" else None
         )
 
-    train_rows, val_rows = split_rows(len(cache), config.val_size, config.seed)
     per_step = config.batch_size * dinfo.world
-    train_ds = PairDataset(
-        cache,
-        mc.n_source,
-        mc.n_target,
-        config.assign_ratio,
-        config.rotation,
-        config.seed,
-        rows=train_rows,
-        samples_per_step=per_step,
-        length=config.iterations * per_step,
-    )
-    val_ds = PairDataset(
-        cache,
-        mc.n_source,
-        mc.n_target,
-        config.assign_ratio,
-        RotationSchedule(config.rotation.end, config.rotation.end),
-        config.seed + 1,
-        rows=val_rows,
-        fixed=True,
-        length=len(val_rows),
-    )
+    train_ds, val_ds = _datasets(data, config, per_step)
     loader = DataLoader(
         train_ds,
         batch_sampler=StepSampler(start, config.iterations, config.batch_size, dinfo),
         num_workers=workers,
     )
     val_loader = DataLoader(val_ds, batch_size=config.batch_size, shuffle=False, num_workers=0)
+    check_loader = None
+    if check is not None:
+        check_loader = DataLoader(_check_dataset(check, config), batch_size=config.batch_size, num_workers=0)
 
     log = MetricsLog(run_dir, start if ckpt is not None else None) if dinfo.main else None
     if dinfo.main:
-        write_json(run_dir / "config.json", config.to_dict())
+        described = data.describe() if isinstance(data, OnlineData) else {"online": False, **data.meta}
+        write_json(run_dir / "config.json", {**config.to_dict(), "data": described})
 
     def checkpoint(path: Path, step: int) -> None:
         save_checkpoint(
@@ -335,6 +374,9 @@ def train(
         nonlocal best, best_metrics
         m = evaluate_batches(model, val_loader, config, dev)
         m = {"step": step, **m}
+        if check_loader is not None:
+            c = evaluate_batches(model, check_loader, config, dev)
+            m.update({"check_" + k.removeprefix("val_"): v for k, v in c.items()})
         log.add(m)
         if best is None or _score(m) > best:
             best, best_metrics = _score(m), m
@@ -344,9 +386,13 @@ def train(
     t0 = time.perf_counter()
     train_time, done, step, last_val = 0.0, 0, start, None
     window: list[float] = []
+    wait_time = 0.0  # of train_time: the optimizer waiting for the next batch
     ts = time.perf_counter()  # throughput counts data loading + the step, not validation or checkpoints
     for batch in loader:
+        wait_time += time.perf_counter() - ts
         batch = {k: v.to(dev) for k, v in batch.items()}
+        for group in optimizer.param_groups:
+            group["lr"] = learning_rate(config, step)
         loss = train_step(train_model, optimizer, batch, config)
         train_time += time.perf_counter() - ts
         step += 1
@@ -365,6 +411,8 @@ def train(
                 "max_rotation_deg": config.rotation.at(step),
                 "labelled_fraction": float((batch["tgt_to_src"] < mc.n_source).float().mean()),
                 "samples_per_s": done * per_step / max(train_time, 1e-9),
+                "data_wait_fraction": wait_time / max(train_time, 1e-9),
+                "lr": optimizer.param_groups[0]["lr"],
             }
             if not window:
                 row["loss"] = None
@@ -393,6 +441,7 @@ def train(
                 "step": step,
                 "skipped_steps": skipped,
                 "samples_per_s": sps,
+                "data_wait_fraction": wait_time / max(train_time, 1e-9),
                 "train_seconds": train_time,
                 "wall_seconds": seconds,
                 "best": best_metrics,
@@ -402,4 +451,6 @@ def train(
                 "init": origin,
             },
         )
-    return TrainResult(run_dir, step, skipped, sps, seconds, best_metrics, last_val)
+    return TrainResult(
+        run_dir, step, skipped, sps, seconds, wait_time / max(train_time, 1e-9), best_metrics, last_val
+    )

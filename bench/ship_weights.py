@@ -1,0 +1,83 @@
+"""Put a run's best weights into the package: ``posereg/weights/dcp-mn.pt`` and the record beside it.
+
+    python -m bench.ship_weights RUN_DIR [--bench FIGURES.json] [--note TEXT]
+
+The checkpoint keeps what inference and ``train --init`` need (weights, model and training configs, step,
+best validation metrics), not the optimizer or RNG states, so it is about a third of ``best.pt``.
+``dcp-mn.json`` records the recipe, the data, steps and hours, the held-out and real-check figures at the
+chosen step, and the bench figures (``--bench``: a JSON of rows, as ``bench.shipped`` writes). Replace the
+shipped file only when the bench says better: every replacement stays in the history.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from posereg.fsutil import atomic_write, write_json
+from posereg.training.checkpoint import read_checkpoint
+
+ROOT = Path(__file__).resolve().parents[1]
+WEIGHTS = ROOT / "posereg" / "weights"
+KEEP = ("format", "version", "model_config", "model_state", "train_config", "step", "best_metrics", "init")
+MAX_BYTES = 10 * 1024 * 1024
+
+
+def _hours(run: Path, step: int) -> float | None:
+    """Training hours to ``step``, from the throughput logged in metrics.jsonl."""
+    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    logged = [r for r in rows if "samples_per_s" in r and r["step"] <= step]
+    if not logged:
+        return None
+    batch = json.loads((run / "config.json").read_text())["batch_size"]
+    return step * batch / logged[-1]["samples_per_s"] / 3600.0
+
+
+def ship(run: Path, bench: dict | None, note: str, name: str = "dcp-mn") -> Path:
+    ckpt = read_checkpoint(run / "best.pt")
+    slim = {k: ckpt[k] for k in KEEP if k in ckpt}
+    dst = WEIGHTS / f"{name}.pt"
+    with atomic_write(dst, "wb") as f:
+        torch.save(slim, f)
+    size = dst.stat().st_size
+    if size > MAX_BYTES:
+        dst.unlink()
+        raise SystemExit(f"{dst}: {size} bytes is over the 10 MB limit of shipped weights")
+    config = json.loads((run / "config.json").read_text())
+    record = {
+        "model": name,
+        "file": dst.name,
+        "bytes": size,
+        "sha256": hashlib.sha256(dst.read_bytes()).hexdigest(),
+        "step": int(ckpt["step"]),
+        "hours": _hours(run, int(ckpt["step"])),
+        "recipe": {k: v for k, v in config.items() if k != "data"},
+        "data": config.get("data"),
+        "init": ckpt.get("init"),
+        "validation": ckpt.get("best_metrics"),
+        "bench": bench,
+        "note": note,
+    }
+    write_json(WEIGHTS / f"{name}.json", record)
+    return dst
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("run", type=Path, help="run folder with best.pt, config.json, metrics.jsonl")
+    ap.add_argument("--bench", type=Path, default=None, help="JSON of the bench figures it reached")
+    ap.add_argument("--note", default="", help="one line on how it was trained")
+    args = ap.parse_args(argv)
+    bench = json.loads(args.bench.read_text()) if args.bench else None
+    dst = ship(args.run, bench, args.note)
+    print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB) and {dst.with_suffix('.json').name}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
