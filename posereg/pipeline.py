@@ -57,6 +57,12 @@ def estimate_pose(
     return res
 
 
+def combined_score(detection_score: float, fit_score: float) -> float:
+    """An estimate's score from a detected mask: the detector's confidence times the fit's, so that BOP's
+    top-k picks prefer confident detections that also fit (both lie in [0, 1])."""
+    return float(np.clip(detection_score, 0.0, 1.0) * fit_score)
+
+
 def _check_finite(res: RegistrationResult, where: str) -> None:
     if not (np.all(np.isfinite(res.R)) and np.all(np.isfinite(res.t)) and math.isfinite(res.score)):
         raise PoseregError(f"{where}: the method returned a non-finite pose")

@@ -208,3 +208,35 @@ def test_ar_intervals_and_paired_difference(tmp_path, capsys):
     assert "interval" not in capsys.readouterr().out
     assert main(["evaluate", str(exact), "--root", root, "--draws", "-1"]) == 2
     assert "--draws must be ≥ 0" in capsys.readouterr().err
+
+
+@needs_lmo
+def test_a_non_finite_pose_counts_as_a_wrong_estimate_and_the_rest_is_scored(tmp_path, capsys):
+    ds = BopDataset(LMO, "lmo")
+    ests = _gt(ds)
+    without = tmp_path / "without_lmo-test.csv"
+    write_results(without, ests[:2] + ests[3:])  # the toolkit's numbers: the row dropped
+    with_nan = tmp_path / "nan_lmo-test.csv"
+    write_results(with_nan, ests)
+    lines = with_nan.read_text().splitlines()
+    fields = lines[3].split(",")
+    fields[5] = "nan nan nan"  # as in a published results file
+    lines[3] = ",".join(fields)
+    with_nan.write_text("\n".join(lines) + "\n")
+    for p in (without, with_nan):
+        assert main(["evaluate", str(p), "--root", str(LMO), "--out", str(tmp_path / p.stem)]) == 0
+    err = capsys.readouterr().err
+    assert str(with_nan) in err and "1 estimate(s) with a non-finite R or t (row 4)" in err
+    a = json.loads((tmp_path / "without_lmo-test" / "scores.json").read_text())["scores"]
+    b = json.loads((tmp_path / "nan_lmo-test" / "scores.json").read_text())["scores"]
+    assert b["ar"] == pytest.approx(a["ar"]) and b["ar"] < 1.0 and b["mssd"] == pytest.approx(7 / 8)
+
+
+@needs_lmo
+def test_a_utf16_results_file_is_one_line_and_exit_2(tmp_path, capsys):
+    p = tmp_path / "u16_lmo-test.csv"
+    p.write_text("scene_id,im_id,obj_id,score,R,t,time\n", encoding="utf-16")
+    rc = main(["evaluate", str(p), "--root", str(LMO)])
+    err = capsys.readouterr().err
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert str(p) in err and "UTF-8" in err

@@ -66,6 +66,22 @@ def test_training_split_and_default_out(tiny, tmp_path, capsys, monkeypatch):
     assert cache.meta["max_images"] == 2 and cache.meta["report"]["n_images"] == 2
 
 
+def test_without_root_bop_path_then_data_bop(tiny, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    bop = tmp_path / "bop"
+    bop.mkdir()
+    monkeypatch.setenv("BOP_PATH", str(bop))
+    line = _one_line_error(capsys, ["prepare", "lmo"], str(bop / "lmo"), "data/bop/lmo")
+    assert "BOP_PATH is not set" not in line
+    (tmp_path / "data" / "bop").mkdir(parents=True)
+    (tmp_path / "data" / "bop" / "lmo").symlink_to(tiny)  # the fallback
+    assert main(["prepare", "lmo", "--out", str(tmp_path / "c1"), *SMALL]) == 0
+    (bop / "lmo").symlink_to(tiny)  # $BOP_PATH comes first
+    assert main(["prepare", "lmo", "--out", str(tmp_path / "c2"), *SMALL]) == 0
+    assert load_cache(tmp_path / "c1").meta["root"] == str(Path("data/bop/lmo"))
+    assert load_cache(tmp_path / "c2").meta["root"] == str(bop / "lmo")
+
+
 @pytest.mark.parametrize(
     "argv, expected",
     [
@@ -79,7 +95,7 @@ def test_training_split_and_default_out(tiny, tmp_path, capsys, monkeypatch):
         (["prepare", "synth", "--root", "{tiny}", "--max-images", "0"], ("--max-images must be >= 1",)),
         (["prepare", "synth", "--out", "{tmp}/s", "--max-images", "3"], ("--max-images needs --root",)),
         (["prepare", "synth", "--root", "{tiny}", "--scenes", "2"], ("--scenes only applies",)),
-        (["prepare", "lmo"], ("prepare lmo needs --root",)),
+        (["prepare", "lmo"], ("no --root given and neither", "data/bop/lmo exists")),
         (["prepare", "synth"], ("prepare synth needs --out DIR",)),
         (["prepare", "synth", "--out", "{tmp}/s", "--split", "test"], ("--split needs --root",)),
         (
@@ -92,7 +108,8 @@ def test_training_split_and_default_out(tiny, tmp_path, capsys, monkeypatch):
         ),
     ],
 )
-def test_user_errors_are_one_line_exit_2(tiny, tmp_path, capsys, argv, expected):
+def test_user_errors_are_one_line_exit_2(tiny, tmp_path, capsys, monkeypatch, argv, expected):
+    monkeypatch.delenv("BOP_PATH", raising=False)
     argv = [a.format(tmp=tmp_path, tiny=tiny) for a in argv]
     _one_line_error(capsys, argv, *expected)
 

@@ -273,3 +273,38 @@ def test_learned_method_runs_from_a_checkpoint(frame, tmp_path, capsys):
         assert problem in capsys.readouterr().err
     assert run([*base_args(frame), "--K", KARG, "--method", "icp", "--precision", "fp32"]) == 2
     assert "only to learned methods" in capsys.readouterr().err
+
+
+def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
+    from posereg.bop.detections import rle_encode
+
+    mask = io.read_mask(frame["mask"])
+    init = tmp_path / "init.json"
+    io.write_json(init, {"R": R_GT.tolist(), "t": T_GT.tolist()})
+    empty = np.zeros_like(mask)
+    dets = tmp_path / "dets.json"
+    entry = {"scene_id": 0, "image_id": 0, "category_id": 1, "bbox": [0, 0, 1, 1], "time": 0.1}
+    io.write_json(
+        dets,
+        [
+            {**entry, "score": 0.5, "segmentation": rle_encode(empty)},
+            {**entry, "score": 0.8, "segmentation": rle_encode(mask)},
+        ],
+    )
+    common = ["--K", KARG, "--depth-scale", 0.1, "--method", "icp", "--no-icp", "--init", init]
+    out_png, out_det = tmp_path / "png.json", tmp_path / "det.json"
+    assert run([*base_args(frame), *common, "--out", out_png]) == 0
+    args = ["register", frame["depth"], dets, frame["model"], *common, "--detection-index", 1, "--out", out_det]
+    assert run(args) == 0
+    a, b = json.loads(out_png.read_text()), json.loads(out_det.read_text())
+    np.testing.assert_allclose(b["R"], a["R"]) and np.testing.assert_allclose(b["t"], a["t"])
+    assert b["score"] == pytest.approx(0.8 * a["score"])  # the detector's confidence times the fit's
+    capsys.readouterr()
+    for extra, problem in (
+        ([], "holds 2 detections"),
+        (["--detection-index", 5], "out of range"),
+        (["--detection-index", 0], "mask is empty"),
+    ):
+        assert run(["register", frame["depth"], dets, frame["model"], *common, *extra]) == 2
+        err = capsys.readouterr().err
+        assert problem in err and str(dets) in err and len(err.strip().splitlines()) == 1

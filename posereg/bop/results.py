@@ -17,20 +17,22 @@ from posereg.fsutil import atomic_write
 HEADER = ["scene_id", "im_id", "obj_id", "score", "R", "t", "time"]
 
 
-def _numbers(path: Path, row: int, name: str, text: str, n: int) -> np.ndarray:
+def _numbers(path: Path, row: int, name: str, text: str, n: int, finite: bool = True) -> np.ndarray:
     try:
         v = np.array([float(x) for x in text.split()], dtype=np.float64)
     except ValueError:
         raise input_error(path, f"row {row}: {name} is not numbers") from None
     if v.size != n:
         raise input_error(path, f"row {row}: {name} has {v.size} numbers, expected {n}")
-    if not np.all(np.isfinite(v)):
+    if finite and not np.all(np.isfinite(v)):
         raise input_error(path, f"row {row}: {name} holds NaN or inf")
     return v
 
 
-def parse_results(path: str | Path, text: str) -> list[Estimate]:
-    """Parse CSV text; the row numbers in errors are line numbers of the file (the header is row 1)."""
+def parse_results(path: str | Path, text: str, allow_nonfinite_pose: bool = False) -> list[Estimate]:
+    """Parse CSV text; the row numbers in errors are line numbers of the file (the header is row 1).
+
+    allow_nonfinite_pose: keep rows whose R or t holds NaN/inf (the evaluator counts them as wrong)."""
     path = Path(path)
     numbered = [(i, ln) for i, ln in enumerate(text.lstrip("\ufeff").splitlines(), start=1) if ln.strip()]
     if not numbered:
@@ -51,18 +53,22 @@ def parse_results(path: str | Path, text: str) -> list[Estimate]:
             raise input_error(path, f"row {i}: ids must be integers and score/time numbers") from None
         if not (math.isfinite(score) and math.isfinite(time)):
             raise input_error(path, f"row {i}: score or time is NaN or inf")
-        R = _numbers(path, i, "R", rec[4], 9).reshape(3, 3)
-        t = _numbers(path, i, "t", rec[5], 3)
+        R = _numbers(path, i, "R", rec[4], 9, not allow_nonfinite_pose).reshape(3, 3)
+        t = _numbers(path, i, "t", rec[5], 3, not allow_nonfinite_pose)
         out.append(Estimate(scene_id, im_id, obj_id, score, R, t, time))
     return out
 
 
-def read_results(path: str | Path) -> list[Estimate]:
-    """Read a BOP results CSV, validating every row."""
+def read_results(path: str | Path, allow_nonfinite_pose: bool = False) -> list[Estimate]:
+    """Read a BOP results CSV, validating every row (see :func:`parse_results`)."""
     path = Path(path)
     if not path.is_file():
         raise input_error(path, "results file not found")
-    return parse_results(path, path.read_text(encoding="utf-8"))
+    try:
+        text = path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise input_error(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})") from None
+    return parse_results(path, text, allow_nonfinite_pose)
 
 
 def format_row(e: Estimate) -> str:

@@ -98,10 +98,26 @@ def _summary_table(report, out: Path) -> Table:
     return table
 
 
+def default_root(dataset: str) -> Path:
+    """Where a dataset lies without --root: ``$BOP_PATH/<dataset>``, then ``data/bop/<dataset>``."""
+    import os
+
+    places = [Path(os.environ["BOP_PATH"]) / dataset] if os.environ.get("BOP_PATH") else []
+    places.append(Path("data") / "bop" / dataset)
+    for p in places:
+        if p.is_dir():
+            return p
+    tried = " nor ".join(str(p) for p in places)
+    hint = "" if os.environ.get("BOP_PATH") else " ($BOP_PATH is not set)"
+    raise PoseregError(f"prepare {dataset}: no --root given and neither {tried} exists{hint}")
+
+
 @app.command()
 def prepare(
     dataset: str = typer.Argument(..., help="tudl | lm | lmo | ycbv | synth"),
-    root: Path | None = typer.Option(None, "--root", help="the dataset's BOP folder (e.g. BOP/lmo)"),
+    root: Path | None = typer.Option(
+        None, "--root", help="the dataset's BOP folder (default: $BOP_PATH/DATASET, then data/bop/DATASET)"
+    ),
     split: str | None = typer.Option(None, "--split", help="split folder (default: the test split)"),
     out: Path | None = typer.Option(
         None,
@@ -138,7 +154,7 @@ def prepare(
         _generate(out, models, scenes, images_per_scene, seed, overwrite)
         return
     if root is None:
-        raise PoseregError(f"prepare {dataset} needs --root (the dataset's BOP folder)")
+        root = default_root(dataset)
     synth_opts = (models, scenes, images_per_scene, overwrite or None)
     given = [n for n, v in zip(_GENERATOR_ONLY, synth_opts, strict=True) if v is not None]
     if given:

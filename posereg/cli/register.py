@@ -51,6 +51,26 @@ def parse_camera(K: str | None, camera: str | None) -> Camera:
     return next(iter(cams.values()))
 
 
+def _detection(path: Path, index: int | None, shape: tuple[int, int]) -> tuple[np.ndarray, float]:
+    """Entry ``index`` of a detections JSON → (mask (H, W) bool, the detector's score)."""
+    from posereg.bop.detections import detection_mask, read_detections
+
+    dets = read_detections(path)
+    if index is None:
+        if len(dets) != 1:
+            raise input_error(path, f"holds {len(dets)} detections: choose one with --detection-index")
+        index = 0
+    if not 0 <= index < len(dets):
+        raise input_error(path, f"--detection-index {index} is out of range (0..{len(dets) - 1})")
+    try:
+        m = detection_mask(dets[index], shape, f"detection {index}")
+    except PoseregError as e:
+        raise input_error(path, str(e)) from None
+    if not m.any():
+        raise input_error(path, f"detection {index}: mask is empty")
+    return m, dets[index].score
+
+
 def read_init(path: Path) -> np.ndarray:
     """4×4 initial pose from a JSON with R (3×3) or cam_R_m2c (9) and t or cam_t_m2c (mm), as --out writes."""
     d = io.load_json(path)
@@ -87,7 +107,11 @@ def pose_record(res, method: str, files: dict[str, str]) -> dict:
 @app.command()
 def register(
     depth: Path = typer.Argument(..., help="Depth PNG (uint16; value × depth scale = mm)."),
-    mask: Path = typer.Argument(..., help="Instance mask PNG (non-zero = object), same size as the depth."),
+    mask: Path = typer.Argument(
+        ...,
+        help="Instance mask PNG (non-zero = object), same size as the depth; or a BOP detections JSON "
+        "(COCO RLE segmentations; pick one with --detection-index).",
+    ),
     model: Path = typer.Argument(..., help="Object model PLY (mm)."),
     K: str = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy (or 9 numbers, row-major)."),
     camera: str = typer.Option(None, "--camera", help="scene_camera.json[:IM_ID] (K and depth_scale)."),
@@ -95,6 +119,9 @@ def register(
         None, "--depth-scale", help="mm per depth unit (default 1, or the camera's)."
     ),
     init: Path = typer.Option(None, "--init", help="Initial pose JSON (R, t mm), e.g. a previous --out."),
+    detection_index: int = typer.Option(
+        None, "--detection-index", help="MASK is a detections JSON: use its entry I (0-based)."
+    ),
     erode: bool = typer.Option(False, "--erode", help="Erode the mask first (LM / LM-O protocol)."),
     out: Path = typer.Option(None, "--out", help="Write the pose as JSON here."),
     overlay: Path = typer.Option(None, "--overlay", help="Write a PNG of the model drawn at the pose."),
@@ -113,14 +140,20 @@ def register(
     seed: mo.Seed = 0,
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
-    from posereg.pipeline import estimate_pose
+    from posereg.pipeline import combined_score, estimate_pose
 
     cam = parse_camera(K, camera)
     scale = depth_scale if depth_scale is not None else cam.depth_scale
     if not np.isfinite(scale) or scale <= 0:
         raise input_error("--depth-scale", f"must be positive, got {scale}")
     depth_mm = io.read_depth(depth, scale)  # (H, W) mm
-    mask_b = io.read_mask(mask, depth_mm.shape)  # (H, W) bool
+    det_score = None
+    if mask.suffix.lower() == ".json":
+        mask_b, det_score = _detection(mask, detection_index, depth_mm.shape)
+    elif detection_index is not None:
+        raise input_error(mask, "--detection-index needs MASK to be a detections JSON")
+    else:
+        mask_b = io.read_mask(mask, depth_mm.shape)  # (H, W) bool
     if not mask_b.any():
         raise input_error(mask, "mask is empty")
     obj = io.read_model(model, 0)
@@ -147,6 +180,8 @@ def register(
         where=where,
     )
 
+    if det_score is not None:
+        res.score = combined_score(det_score, res.score)
     table = Table(title=f"{meth.name}: {model.name} in {depth.name}", show_header=False)
     R = np.asarray(res.R)
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))

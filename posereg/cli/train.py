@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.progress import (
@@ -26,8 +27,10 @@ from rich.table import Table
 
 from posereg.cli.app import app, console
 from posereg.data.cache import PairCache, load_cache
-from posereg.data.rendered import OnlineData
 from posereg.errors import input_error
+
+if TYPE_CHECKING:
+    from posereg.data.rendered import OnlineData
 
 
 def _load_data(data: Path, out: Path, split: str | None, n_target: int, seed: int, workers: int) -> PairCache:
@@ -62,7 +65,7 @@ def _load_data(data: Path, out: Path, split: str | None, n_target: int, seed: in
 
 def _online(render: list[Path], procedural: int) -> OnlineData:
     """Models folders (obj_*.ply) or BOP roots (their models/) to render pairs of, plus procedural objects."""
-    from posereg.data.rendered import RenderSpec
+    from posereg.data.rendered import OnlineData, RenderSpec
     from posereg.synth.writer import load_models
 
     models, sources = [], []

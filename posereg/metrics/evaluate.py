@@ -96,17 +96,23 @@ def _check_estimates(
     source: Path | None,
     lines: list[int] | None,
     scene_gt: Callable[[int], dict],
-) -> list[str]:
-    """Refuse ids the dataset lacks and duplicate rows; return warnings (R not a rotation)."""
+) -> tuple[list[str], set[int]]:
+    """Refuse ids the dataset lacks and duplicate rows → (warnings, indices of non-finite poses).
+
+    An estimate whose R or t holds NaN or inf is kept as a wrong estimate of its target (the BOP toolkit's
+    errors are then NaN, which pass no threshold); one warning names them."""
     where = source if source is not None else dataset.root
     scenes = set(dataset.scene_ids(split))
     objs = set(dataset.models_info)
     seen: dict[tuple, int] = {}
     warnings = []
+    nonfinite: set[int] = set()
     for i, e in enumerate(ests):
         lab = _label(lines, i)
-        if not (np.all(np.isfinite(e.R)) and np.all(np.isfinite(e.t)) and np.isfinite(e.score)):
-            raise input_error(where, f"{lab}: R, t or score holds NaN or inf")
+        if not np.isfinite(e.score):
+            raise input_error(where, f"{lab}: score holds NaN or inf")
+        if not (np.all(np.isfinite(e.R)) and np.all(np.isfinite(e.t))):
+            nonfinite.add(i)
         if e.obj_id not in objs:
             raise input_error(where, f"{lab}: obj_id {e.obj_id} is not in {dataset.name}'s models_info")
         if e.scene_id not in scenes:
@@ -127,13 +133,22 @@ def _check_estimates(
         if key in seen:
             raise input_error(where, f"{lab}: duplicate of {_label(lines, seen[key])} (same ids and pose)")
         seen[key] = i
+        if i in nonfinite:
+            continue
         dev = float(np.abs(np.asarray(e.R) @ np.asarray(e.R).T - np.eye(3)).max())
         if dev > ORTHONORMAL_TOL or np.linalg.det(e.R) <= 0:
             warnings.append(
                 f"{where}: {lab}: R is not a rotation (|RRᵀ−I| = {dev:.3g}, det = "
                 f"{np.linalg.det(e.R):.3g}); scored as given, as the BOP toolkit does"
             )
-    return warnings
+    if nonfinite:
+        first = sorted(nonfinite)
+        shown = ", ".join(_label(lines, i) for i in first[:5]) + (", …" if len(first) > 5 else "")
+        warnings.append(
+            f"{where}: {len(first)} estimate(s) with a non-finite R or t ({shown}) count as wrong estimates "
+            "of their targets"
+        )
+    return warnings, nonfinite
 
 
 def _method_name(source: Path | None) -> str:
@@ -165,7 +180,7 @@ def evaluate(
             f"unknown metric(s) {','.join(bad) or '(none)'}; choose from {','.join(ALL_METRICS)}"
         )
     source = Path(results) if isinstance(results, (str, Path)) else None
-    ests = read_results(source) if source is not None else list(results)
+    ests = read_results(source, allow_nonfinite_pose=True) if source is not None else list(results)
     if source is not None and not ests:
         raise input_error(source, "no estimates (header only)")
 
@@ -177,7 +192,7 @@ def evaluate(
         return gt_cache[sid]
 
     lines = data_lines(source) if source is not None else None
-    warnings = _check_estimates(ests, dataset, split, source, lines, scene_gt)
+    warnings, nonfinite = _check_estimates(ests, dataset, split, source, lines, scene_gt)
     if isinstance(targets, (str, Path)):
         tlist = dataset.targets(split, targets)
     elif targets is None:
@@ -204,7 +219,7 @@ def evaluate(
             skipped["vsd"] = why
     computed = tuple(m for m in metrics if m != "vsd" or "vsd" not in skipped)
     jobs, groups, job_groups, no_info = _build_jobs(
-        dataset, split, tlist, ests, scene_gt, diameters, want_depth="vsd" in computed
+        dataset, split, tlist, ests, scene_gt, diameters, want_depth="vsd" in computed, nonfinite=nonfinite
     )
     if no_info:
         warnings.append(
@@ -216,6 +231,9 @@ def evaluate(
     for idx, job_errs in zip(job_groups, errs, strict=True):
         for k, e in zip(idx, job_errs, strict=True):
             groups[k].errors = e
+            wrong = [i for i, r in enumerate(groups[k].est_rows) if int(r) in nonfinite]
+            for m in e:  # a non-finite pose is wrong by every metric at every threshold
+                e[m][wrong] = np.inf
 
     s = _scores(
         groups,
@@ -271,8 +289,17 @@ def _build_jobs(
     scene_gt: Callable[[int], dict],
     diameters: dict[int, float],
     want_depth: bool,
+    nonfinite: set[int] | frozenset[int] = frozenset(),
 ) -> tuple[list[ImageJob], list[TargetGroup], list[list[int]], set[int]]:
-    """One job per target image, one group per target (its top ``inst_count`` estimates by score)."""
+    """One job per target image, one group per target (its top ``inst_count`` estimates by score).
+
+    nonfinite: estimates whose errors are set to inf afterwards; they are computed at a pose 1 km away."""
+
+    def pose(r: int) -> tuple[np.ndarray, np.ndarray]:
+        if r in nonfinite:
+            return np.eye(3), np.array([0.0, 0.0, 1e6])
+        return np.asarray(ests[r].R, np.float64), np.asarray(ests[r].t, np.float64)
+
     by_key: dict[tuple[int, int, int], list[int]] = defaultdict(list)
     for i, e in enumerate(ests):
         by_key[(e.scene_id, e.im_id, e.obj_id)].append(i)
@@ -329,8 +356,8 @@ def _build_jobs(
                     obj_id,
                     np.array([gts[j].R for j in gt_ids]).reshape(-1, 3, 3),  # (G, 3, 3)
                     np.array([gts[j].t for j in gt_ids]).reshape(-1, 3),  # (G, 3)
-                    np.array([ests[r].R for r in rows], np.float64).reshape(-1, 3, 3),  # (E, 3, 3)
-                    np.array([ests[r].t for r in rows], np.float64).reshape(-1, 3),  # (E, 3)
+                    np.array([pose(r)[0] for r in rows], np.float64).reshape(-1, 3, 3),  # (E, 3, 3)
+                    np.array([pose(r)[1] for r in rows], np.float64).reshape(-1, 3),  # (E, 3)
                 )
             )
         jobs.append(job)
