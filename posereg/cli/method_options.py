@@ -70,6 +70,14 @@ Precision = Annotated[
 Threads = Annotated[
     int | None, typer.Option("--threads", help="Learned methods on CPU: torch threads (default: 1 per core).")
 ]
+CacheDir = Annotated[
+    Path | None,
+    typer.Option(
+        "--cache-dir",
+        help="Folder of the per-model preparation kept between runs (default $XDG_CACHE_HOME/posereg; "
+        "'off' disables it).",
+    ),
+]
 Seed = Annotated[int, typer.Option("--seed", help="Seed of the cloud sampling and RANSAC.")]
 
 

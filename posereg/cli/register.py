@@ -138,9 +138,13 @@ def register(
     precision: mo.Precision = "auto",
     threads: mo.Threads = None,
     seed: mo.Seed = 0,
+    cache_dir: mo.CacheDir = None,
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
+    from posereg import diskcache
     from posereg.pipeline import combined_score, estimate_pose
+
+    diskcache.use(cache_dir)
 
     cam = parse_camera(K, camera)
     scale = depth_scale if depth_scale is not None else cam.depth_scale

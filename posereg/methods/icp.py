@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from posereg import diskcache
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import (
@@ -101,12 +102,18 @@ class SurfaceGrid:
     Points outside the grid are farther than ``margin_mm`` from every sample: distance ∞, no correspondence.
     """
 
-    def __init__(self, samples: np.ndarray, margin_mm: float, max_cells: int = 1 << 18):
+    def __init__(
+        self, samples: np.ndarray, margin_mm: float, max_cells: int = 1 << 18, table: np.ndarray | None = None
+    ):
+        """table: a previously built lookup table of the same samples and margin (from the disk cache)."""
         self.samples = np.asarray(samples, np.float64)  # (S, 3) model frame, mm
         self.lo = self.samples.min(0) - margin_mm  # (3,) grid corner
         extent = self.samples.max(0) + margin_mm - self.lo  # (3,)
         self.cell = float(np.cbrt(np.prod(extent) / max_cells))  # cell edge, mm
         self.shape = np.maximum(np.ceil(extent / self.cell).astype(np.int64), 1)  # (3,) cells per axis
+        if table is not None and len(table) == int(np.prod(self.shape)):
+            self.table = np.asarray(table, np.int64)
+            return
         axes = [self.lo[i] + self.cell * (np.arange(self.shape[i]) + 0.5) for i in range(3)]
         centres = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)  # (C, 3), C ≤ ~max_cells
         self.table = SurfaceDistance(self.samples).nearest(centres)  # (C,) sample index per cell, flat
@@ -130,19 +137,37 @@ class SurfaceGrid:
 
 
 class SurfaceCache:
-    """Per-model dense surface clouds, built once per obj_id (the expensive part of every call)."""
+    """Per-model dense surface clouds and lookup grids, built once per model (the expensive part of a
+    call) and kept on disk by :mod:`posereg.diskcache`, so the next process on the same mesh loads them."""
 
     def __init__(self, params: SurfaceParams = SurfaceParams()):
         self.params = params
         self._clouds: dict[tuple, o3d.geometry.PointCloud] = {}
         self._index: dict[tuple, SurfaceDistance] = {}
         self._grid: dict[tuple, SurfaceGrid] = {}
+        self._hash: dict[tuple, str] = {}
+
+    def _mesh(self, model: ObjectModel) -> str:
+        key = model_key(model)
+        if key not in self._hash:
+            self._hash[key] = diskcache.mesh_hash(model.vertices, model.faces)
+        return self._hash[key]
 
     def get(self, model: ObjectModel) -> o3d.geometry.PointCloud:
         key = model_key(model)
         if key not in self._clouds:
             p = self.params
-            self._clouds[key] = surface_cloud(model, p.voxel_rel * model.diameter, p.n_samples, p.seed)
+            voxel = p.voxel_rel * model.diameter
+            spec = (p.n_samples, p.seed, float(voxel))
+            stored = diskcache.load("surface", self._mesh(model), spec)
+            if stored is not None:
+                pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(stored["points"]))
+                pcd.normals = o3d.utility.Vector3dVector(stored["normals"])
+            else:
+                pcd = surface_cloud(model, voxel, p.n_samples, p.seed)
+                arrays = {"points": np.asarray(pcd.points), "normals": np.asarray(pcd.normals)}
+                diskcache.save("surface", self._mesh(model), spec, arrays)
+            self._clouds[key] = pcd
         return self._clouds[key]
 
     def index(self, model: ObjectModel) -> SurfaceDistance:
@@ -156,7 +181,14 @@ class SurfaceCache:
         """Lookup-table form of :meth:`get`'s points out to ``margin_mm``, built once (coarse alignment)."""
         key = (*model_key(model), float(margin_mm))
         if key not in self._grid:
-            self._grid[key] = SurfaceGrid(np.asarray(self.get(model).points), margin_mm)
+            points = np.asarray(self.get(model).points)
+            p = self.params
+            spec = (p.n_samples, p.seed, float(p.voxel_rel * model.diameter), float(margin_mm))
+            stored = diskcache.load("grid", self._mesh(model), spec)
+            grid = SurfaceGrid(points, margin_mm, table=None if stored is None else stored["table"])
+            if stored is None:
+                diskcache.save("grid", self._mesh(model), spec, {"table": grid.table.astype(np.int32)})
+            self._grid[key] = grid
         return self._grid[key]
 
 
