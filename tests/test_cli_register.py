@@ -294,8 +294,8 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
     common = ["--K", KARG, "--depth-scale", 0.1, "--method", "icp", "--no-icp", "--init", init]
     out_png, out_det = tmp_path / "png.json", tmp_path / "det.json"
     assert run([*base_args(frame), *common, "--out", out_png]) == 0
-    args = ["register", frame["depth"], dets, frame["model"], *common, "--detection-index", 1, "--out", out_det]
-    assert run(args) == 0
+    args = ["register", frame["depth"], dets, frame["model"], *common, "--detection-index", 1]
+    assert run([*args, "--out", out_det]) == 0
     a, b = json.loads(out_png.read_text()), json.loads(out_det.read_text())
     np.testing.assert_allclose(b["R"], a["R"]) and np.testing.assert_allclose(b["t"], a["t"])
     assert b["score"] == pytest.approx(0.8 * a["score"])  # the detector's confidence times the fit's
