@@ -1,0 +1,66 @@
+"""``posereg symmetries``: find each model's symmetries and write them as BOP's models_info fields.
+
+    posereg symmetries MODELS_DIR [--out MODELS_DIR/models_info_symmetries.json] [--tolerance 0.02]
+
+The original models_info.json is kept; the new file holds every entry of it (or the diameter and extents
+computed from the mesh) with ``symmetries_continuous`` / ``symmetries_discrete`` replaced by what was
+found (see :mod:`posereg.geometry.symmetry`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from posereg.cli.app import app, console
+from posereg.errors import PoseregError, input_error
+
+TOLERANCE = 0.02  # posereg.geometry.symmetry.TOLERANCE, without importing Open3D for --help
+
+
+@app.command()
+def symmetries(
+    models_dir: Path = typer.Argument(..., help="A BOP models folder (obj_NNNNNN.ply, mm)."),
+    out: Path = typer.Option(
+        None, "--out", help="The new models_info JSON (default MODELS_DIR/models_info_symmetries.json)."
+    ),
+    tolerance: float = typer.Option(
+        TOLERANCE,
+        "--tolerance",
+        help="Largest distance off the surface, × diameter, a symmetry may move a point.",
+    ),
+    samples: int = typer.Option(3000, "--samples", help="Surface samples tested per candidate."),
+) -> None:
+    """Find the continuous axes and discrete rotations that map each model's surface onto itself."""
+    import time
+
+    from posereg.fsutil import write_json
+    from posereg.geometry.symmetry import find_symmetries
+    from posereg.synth.writer import load_models
+
+    if not 0.0 < tolerance < 0.5:
+        raise PoseregError(f"--tolerance must lie in (0, 0.5), got {tolerance}")
+    if samples < 100:
+        raise PoseregError(f"--samples must be >= 100, got {samples}")
+    out = out or models_dir / "models_info_symmetries.json"
+    if out.resolve() == (models_dir / "models_info.json").resolve():
+        raise input_error(out, "would overwrite the original models_info.json; choose another --out")
+    if out.parent.exists() and not out.parent.is_dir():
+        raise input_error(out, "its folder is a file")
+    models = load_models(models_dir)
+    table = Table(title=f"symmetries of {models_dir} (tolerance {tolerance:g} × diameter)")
+    for col in ("obj_id", "continuous axes", "discrete", "ms"):
+        table.add_column(col, justify="right")
+    info: dict[str, dict] = {}
+    t0 = time.perf_counter()
+    for m in models:
+        found = find_symmetries(m.vertices, m.faces, tolerance, samples)
+        entry = {k: v for k, v in m.info.items() if not k.startswith("symmetries_")}
+        info[str(m.obj_id)] = {**entry, **found.models_info()}
+        axes = ", ".join("[" + " ".join(f"{v:+.2f}" for v in c["axis"]) + "]" for c in found.continuous)
+        table.add_row(str(m.obj_id), axes or "–", str(len(found.discrete)), f"{1000 * found.seconds:.0f}")
+    write_json(out, info)
+    console.print(table)
+    console.print(f"wrote {out} ({len(models)} models, {time.perf_counter() - t0:.1f} s)", highlight=False)

@@ -1,0 +1,75 @@
+"""Symmetries found from the mesh: a cylinder's axis, a box's three flips, none on an asymmetric object."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import trimesh
+
+from posereg.bop import io
+from posereg.cli import main
+from posereg.geometry.symmetry import find_symmetries
+from posereg.metrics.symmetry import symmetry_transforms
+from posereg.synth.objects import make_object
+
+
+def _moved(mesh: trimesh.Trimesh, seed: int) -> tuple[trimesh.Trimesh, np.ndarray]:
+    """The mesh turned (R) and shifted off the origin: symmetries must not rely on an aligned frame."""
+    m = mesh.copy()
+    T = trimesh.transformations.random_rotation_matrix(np.random.default_rng(seed).random(3))
+    m.apply_transform(T)
+    m.apply_translation([12.0, -7.0, 30.0])
+    return m, T[:3, :3]
+
+
+def _angles(Ts: list[np.ndarray]) -> list[float]:
+    return sorted(math.degrees(math.acos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))) for T in Ts)
+
+
+def test_cylinder_has_one_continuous_axis_and_a_flip():
+    m, R = _moved(trimesh.creation.cylinder(radius=30, height=100, sections=64), 1)
+    s = find_symmetries(np.asarray(m.vertices), np.asarray(m.faces))
+    assert len(s.continuous) == 1 and len(s.discrete) == 1
+    axis = R @ np.array([0.0, 0.0, 1.0])  # trimesh's cylinder stands on z
+    assert abs(float(np.asarray(s.continuous[0]["axis"]) @ axis)) > math.cos(math.radians(1.0))
+    np.testing.assert_allclose(s.continuous[0]["offset"], m.centroid, atol=0.5)  # the axis passes the centre
+    assert abs(_angles(s.discrete)[0] - 180.0) < 1.0
+
+
+def test_box_has_three_180_degree_flips_that_map_its_vertices_onto_themselves():
+    m, _ = _moved(trimesh.creation.box(extents=(40, 60, 100)), 2)
+    s = find_symmetries(np.asarray(m.vertices), np.asarray(m.faces))
+    assert s.continuous == [] and len(s.discrete) == 3
+    assert all(abs(a - 180.0) < 0.5 for a in _angles(s.discrete))
+    V = np.asarray(m.vertices)
+    for T in s.discrete:
+        moved = V @ T[:3, :3].T + T[:3, 3]
+        assert np.linalg.norm(moved[:, None] - V[None], axis=2).min(1).max() < 0.5  # corners onto corners
+
+
+def test_asymmetric_control_has_none():
+    m = make_object("drill", 200.0, np.random.default_rng(0))
+    s = find_symmetries(np.asarray(m.vertices), np.asarray(m.faces))
+    assert s.continuous == [] and s.discrete == []
+
+
+def test_cli_writes_a_new_models_info_the_metrics_can_read(tmp_path, capsys):
+    d = tmp_path / "models"
+    d.mkdir()
+    box = trimesh.creation.box(extents=(40, 60, 100))
+    io.write_model_ply(d / "obj_000001.ply", np.asarray(box.vertices), np.asarray(box.faces))
+    original = {"1": {"diameter": 123.3, "note": "kept"}}
+    (d / "models_info.json").write_text(json.dumps(original))
+    assert main(["symmetries", str(d)]) == 0
+    assert json.loads((d / "models_info.json").read_text()) == original  # the original is kept
+    info = json.loads((d / "models_info_symmetries.json").read_text())["1"]
+    assert info["note"] == "kept" and len(info["symmetries_discrete"]) == 3
+    assert symmetry_transforms([np.array(s).reshape(4, 4) for s in info["symmetries_discrete"]]).shape == (
+        4,
+        4,
+        4,
+    )
+    assert main(["symmetries", str(d), "--out", str(d / "models_info.json")]) == 2
+    assert "would overwrite the original" in capsys.readouterr().err
