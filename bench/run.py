@@ -74,6 +74,9 @@ MODES = {
     # the main pair's constant-rate run still improves at its end; 2000 more steps at a tenth of the rate
     # raised DCP-MN's validation accuracy (< 10°) from 0.23 to 0.27 in ~10 min (docs/EXPERIMENTS.md)
     "full": Mode("full", 8, 40, 16, 1500, None, main_iterations=None, finetune=(2000, 1e-4)),
+    # no training: the full mode's test sets (its synthetic test split is drawn per test image, so the same)
+    # for the classical rows and checkpoints given or shipped (`--networks none`)
+    "eval": Mode("eval", 1, 1, 16, None, None, main_iterations=None),
 }
 
 
