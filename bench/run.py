@@ -345,6 +345,7 @@ class Row:
     true_inliers: float | None = None
     failures: int = 0
     scores: Scores | None = field(default=None, repr=False, compare=False)  # for the paired intervals
+    error: str | None = None  # the method could not be built or run: the row says so, it is not dropped
 
 
 def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) -> Path | None:
@@ -356,8 +357,9 @@ def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) 
     return path
 
 
-def run_method(name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, seed: int) -> Row | None:
-    """Export ``name`` on ``ts`` (restricted to ``ts.images``) and evaluate it."""
+def run_method(name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, seed: int) -> Row:
+    """Export ``name`` on ``ts`` (restricted to ``ts.images``) and evaluate it; a method that cannot be
+    built gives a row marked failed (``error``)."""
     from posereg.methods.registry import make_method
     from posereg.metrics import evaluate
     from posereg.pipeline import export_dataset
@@ -376,9 +378,9 @@ def run_method(name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, seed:
             method = make_method("icp+icp", hypotheses=24, seed=seed)
         else:
             method = make_method(name, seed=seed)
-    except Exception as e:  # e.g. PPF without opencv-contrib
-        log(f"  {name}: unavailable ({e})")
-        return None
+    except Exception as e:  # e.g. PPF without opencv-contrib; a bug too: reported as a failed row
+        log(f"  {name}: FAILED ({type(e).__name__}: {e})")
+        return Row(name, {}, 0, None, error=f"{type(e).__name__}: {e}")
     matches: list[tuple[int, int]] = []
 
     def on_result(inst, result) -> None:
@@ -438,7 +440,8 @@ def table(rows: list[Row]) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         m = "–" if r.pred_matches is None else f"{r.pred_matches:.1f} / {r.true_inliers:.1f}"
-        cells = [r.method, *(_f(r.overall.get(k)) for k, _ in COLS), m, _f(r.ms_per_instance, 0)]
+        name = r.method if r.error is None else f"{r.method} (failed: {r.error})"
+        cells = [name, *(_f(r.overall.get(k)) for k, _ in COLS), m, _f(r.ms_per_instance, 0)]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -805,8 +808,6 @@ def main(argv: list[str] | None = None) -> int:
         rows = []
         for name in names:
             row = run_method(name, ts, ckpts, work, args.seed)
-            if row is None:
-                continue
             rows.append(row)
             if ts.dataset.name == "ycbv":
                 timing[name] = row.ms_per_instance
@@ -819,9 +820,7 @@ def main(argv: list[str] | None = None) -> int:
             ablation.append(synthetic[name])
             continue
         if name.removesuffix("+icp") in ckpts:
-            row = run_method(name, sets[-1], ckpts, work, args.seed)
-            if row is not None:
-                ablation.append(row)
+            ablation.append(run_method(name, sets[-1], ckpts, work, args.seed))
     argv = sys.argv[1:] if argv is None else argv
     make = {
         ("--out", "BENCHMARKS.md"): "make bench",

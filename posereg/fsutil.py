@@ -39,3 +39,75 @@ def write_json(path: str | Path, obj: Any, indent: int | None = 2) -> None:
     with atomic_write(path) as f:
         json.dump(obj, f, indent=indent, allow_nan=False)
         f.write("\n")
+
+
+def check_output(path: str | Path, what: str = "output") -> Path:
+    """Refuse, before any work, an output path that cannot be written: under a regular file, a folder
+    where a file goes, or a read-only folder. Nothing is created."""
+    from posereg.errors import input_error
+
+    path = Path(path)
+    if path.is_dir():
+        raise input_error(path, f"{what} is a folder, expected a file path")
+    parent = path.parent
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir():
+        raise input_error(path, f"cannot write the {what}: {parent} is a file, not a folder")
+    if not os.access(parent, os.W_OK | os.X_OK):
+        raise input_error(path, f"cannot write the {what}: {parent} is not writable")
+    return path
+
+
+def check_output_dir(path: str | Path, what: str = "output folder") -> Path:
+    """Like :func:`check_output` for a folder: it may exist as a folder, never as a file."""
+    from posereg.errors import input_error
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise input_error(path, f"{what} is a file, expected a folder")
+    if not path.exists():
+        check_output(path, what)
+    elif not os.access(path, os.W_OK | os.X_OK):
+        raise input_error(path, f"{what} is not writable")
+    return path
+
+
+@contextlib.contextmanager
+def file_lock(lock_path: str | Path, what: str | Path) -> Iterator[None]:
+    """Hold an advisory ``flock`` on ``lock_path`` (created if need be) while writing ``what``.
+
+    A second posereg process writing the same output gets a one-line error instead of racing it
+    (last writer wins). The lock file is left in place: deleting it would race a waiting locker."""
+    import fcntl
+
+    from posereg.errors import input_error
+
+    lock_path = Path(lock_path)
+    lock_path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(lock_path, "a")  # noqa: SIM115 - held open for the lock's lifetime
+    try:
+        try:
+            fcntl.flock(f.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise input_error(
+                what,
+                f"in use by another posereg process (lock {lock_path}); wait for it or pick another --out",
+            ) from None
+        yield
+    finally:
+        f.close()  # closing releases the lock
+
+
+def clean_stale_temps(path: str | Path) -> list[Path]:
+    """Remove the ``.NAME.*.tmp`` files a killed :func:`atomic_write` of ``path`` left; returns them.
+
+    Call it only while holding the lock on ``path``: a live writer's temp file looks the same."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    stale = sorted(path.parent.glob(f".{path.name}.*.tmp"))
+    for p in stale:
+        with contextlib.suppress(FileNotFoundError):
+            p.unlink()
+    return stale

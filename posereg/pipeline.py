@@ -3,18 +3,20 @@
 :func:`estimate_pose` is one frame: depth + mask + K + model → target cloud → method → pose.
 :func:`export_dataset` runs a method over the targets of a BOP split and writes the results CSV:
 batched registration, clouds built by ``workers`` threads, whole images appended atomically (the
-CSV is rewritten through a temp file + rename, never left truncated), resumable (images already in
-the CSV are skipped), and a bad instance becomes a reported failure with no row rather than a crash.
+CSV is rewritten through a temp file + rename, never left truncated), resumable per target (a sidecar
+JSON records what made the CSV and which targets are done), locked against a second writer, and a bad
+instance becomes a reported failure with no row rather than a crash.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
 import time
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -23,7 +25,8 @@ from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.results import read_results, write_results
 from posereg.bop.types import Estimate, ObjectModel, Target
-from posereg.errors import PoseregError
+from posereg.errors import PoseregError, input_error
+from posereg.fsutil import check_output, clean_stale_temps, file_lock, write_json
 from posereg.geometry.clouds import CloudParams, target_cloud
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 
@@ -98,7 +101,7 @@ class ExportReport:
     n_instances: int = 0  # GT instances attempted this run
     n_rows: int = 0  # rows written this run
     n_images: int = 0  # images processed this run
-    n_images_skipped: int = 0  # images already in the CSV (resume)
+    n_images_skipped: int = 0  # images whose targets were all done before (resume)
     failures: list[Failure] = field(default_factory=list)
     stage_seconds: dict[str, list[float]] = field(default_factory=dict)
 
@@ -117,6 +120,7 @@ class _Prepared:
     items: list[tuple[Instance, np.ndarray, float, View]]
     failures: list[Failure]
     n_targets: int
+    targets: list[Target] = field(default_factory=list)
 
 
 def instance_seed(seed: int, inst: Instance) -> np.random.Generator:
@@ -131,6 +135,7 @@ class _SceneFiles:
         self.dataset, self.split = dataset, split
         self._camera: dict[int, dict] = {}
         self._gt: dict[int, dict] = {}
+        self._gt_info: dict[int, dict | None] = {}
 
     def camera(self, scene_id: int):
         if scene_id not in self._camera:
@@ -141,6 +146,25 @@ class _SceneFiles:
         if scene_id not in self._gt:
             self._gt[scene_id] = self.dataset.scene_gt(self.split, scene_id)
         return self._gt[scene_id]
+
+    def gt_info(self, scene_id: int):
+        if scene_id not in self._gt_info:
+            self._gt_info[scene_id] = self.dataset.scene_gt_info(self.split, scene_id)
+        return self._gt_info[scene_id]
+
+
+# BOP counts a GT instance in a target's inst_count when at least this fraction of it is visible.
+MIN_VISIB_FRACT = 0.1
+
+
+def pick_instances(gts: list, infos: list | None, obj_id: int, inst_count: int) -> list[int]:
+    """The scene_gt indices to register for a target: ``inst_count`` instances of ``obj_id``, the most
+    visible first when scene_gt_info.json is there (BOP's inst_count counts instances with
+    visib_fract ≥ 0.1, so a hidden instance must not take a visible one's slot), in scene_gt order."""
+    idx = [i for i, g in enumerate(gts) if g.obj_id == obj_id]
+    if infos is not None and len(infos) == len(gts):
+        idx.sort(key=lambda i: -infos[i].visib_fract)  # stable: ties keep scene_gt order
+    return sorted(idx[: max(inst_count, 1)])
 
 
 def _prepare_image(
@@ -154,7 +178,7 @@ def _prepare_image(
 ) -> _Prepared:
     """Load depth, masks and models of one image and build every instance's target cloud."""
     sid, im = targets[0].scene_id, targets[0].im_id
-    prep = _Prepared(sid, im, [], [], len(targets))
+    prep = _Prepared(sid, im, [], [], len(targets), list(targets))
     try:
         cams, gts = files.camera(sid), files.gt(sid)
         if im not in cams:
@@ -163,11 +187,13 @@ def _prepare_image(
             raise PoseregError(f"scene {sid}: image {im} missing from scene_gt.json")
         cam = cams[im]
         depth = dataset.depth(split, sid, im, cam)  # (H, W) mm
+        io.check_K(cam.K, depth.shape[1], depth.shape[0], f"scene {sid} image {im} cam_K")
+        infos = (files.gt_info(sid) or {}).get(im)
     except PoseregError as e:
         prep.failures += [Failure(sid, im, t.obj_id, -1, str(e)) for t in targets]
         return prep
     for t in targets:
-        gt_indices = [i for i, g in enumerate(gts[im]) if g.obj_id == t.obj_id][: max(t.inst_count, 1)]
+        gt_indices = pick_instances(gts[im], infos, t.obj_id, t.inst_count)
         if not gt_indices:
             prep.failures.append(
                 Failure(sid, im, t.obj_id, -1, f"obj {t.obj_id} has no GT instance in this image")
@@ -239,6 +265,66 @@ def group_by_image(targets: Iterable[Target]) -> dict[tuple[int, int], list[Targ
     return out
 
 
+def sidecar_path(out_csv: str | Path) -> Path:
+    """The JSON beside a results CSV recording what made it (BOP tools read only the CSV)."""
+    out_csv = Path(out_csv)
+    return out_csv.with_name(out_csv.name + ".json")
+
+
+def lock_path(out_csv: str | Path) -> Path:
+    out_csv = Path(out_csv)
+    return out_csv.with_name(f".{out_csv.name}.lock")
+
+
+def _run_identity(
+    dataset: BopDataset,
+    split: str,
+    method: RegistrationMethod,
+    params: CloudParams,
+    seed: int,
+    provenance: dict | None,
+) -> dict:
+    """What decides the rows: dataset, split, method and its options, seed, cloud parameters (JSON form)."""
+    run = {
+        "dataset": dataset.name,
+        "split": split,
+        "method": method.name,
+        "seed": seed,
+        "cloud": asdict(params),
+        **(provenance or {}),
+    }
+    return json.loads(json.dumps(run, default=str))
+
+
+def _resume_state(out_csv: Path, run: dict) -> tuple[list[Estimate], set[tuple[int, int, int]]]:
+    """(rows kept, targets done) of an earlier run of the same ``run``; refuses a file made otherwise."""
+    kept = read_results(out_csv)
+    side = sidecar_path(out_csv)
+    if not side.is_file():
+        if not kept:
+            return [], set()
+        raise input_error(
+            out_csv,
+            f"holds results but no {side.name} saying what made them; pass --no-resume to overwrite it "
+            "or pick another --out",
+        )
+    recorded = io.load_json(side)
+    if not isinstance(recorded, dict) or not isinstance(recorded.get("run"), dict):
+        raise input_error(side, "not a posereg results record (expected run and done)")
+    if recorded["run"] != run:
+        old = recorded["run"]
+        diff = ", ".join(f"{k} {old.get(k)!r}" for k in sorted({*run, *old}) if run.get(k) != old.get(k))
+        raise input_error(
+            out_csv,
+            f"was made by another run ({diff}); pass --no-resume to overwrite it or pick another --out",
+        )
+    try:
+        done = {(int(s), int(i), int(o)) for s, i, o in recorded.get("done", [])}
+    except (TypeError, ValueError):
+        raise input_error(side, "done is not a list of [scene_id, im_id, obj_id]") from None
+    return kept, done | {(e.scene_id, e.im_id, e.obj_id) for e in kept}
+
+
 def export_dataset(
     dataset: BopDataset,
     split: str,
@@ -254,6 +340,7 @@ def export_dataset(
     seed: int = 0,
     progress: Callable[[int, int], None] | None = None,
     on_result: Callable[[Instance, RegistrationResult], None] | None = None,
+    provenance: dict | None = None,
 ) -> ExportReport:
     """Register every target of ``split`` and write a BOP results CSV; see the module docstring.
 
@@ -262,17 +349,69 @@ def export_dataset(
     mask_visib. The per-image time is the sum of its instances' stage times. ``progress(done,
     total)`` is called after each image; ``on_result(instance, result)`` after each registration
     (benchmarks count matches against GT with it).
+
+    Beside the CSV, RESULTS.csv.json records what made it (dataset, split, method, seed, cloud
+    parameters and ``provenance``: options, checkpoint hash) and which targets are done; ``resume``
+    skips those targets and refuses a CSV made by another run. A lock file held while writing makes a
+    second export to the same CSV fail at once; temp files a killed run left are removed.
     """
     out_csv = Path(out_csv)
     if workers < 1 or batch_size < 1:
         raise PoseregError(f"workers and batch size must be ≥ 1 (got {workers}, {batch_size})")
+    check_output(out_csv, "results CSV")
     targets = dataset.all_targets(split) if all_instances else dataset.targets(split, targets_path)
     params = params or CloudParams(erode_mask=dataset.preset.erode_mask)
-    by_image = group_by_image(targets)
-    kept: list[Estimate] = read_results(out_csv) if resume and out_csv.is_file() else []
-    done = {(e.scene_id, e.im_id) for e in kept}
-    todo = [k for k in by_image if k not in done]
+    run = _run_identity(dataset, split, method, params, seed, provenance)
+    with file_lock(lock_path(out_csv), out_csv):
+        for p in (out_csv, sidecar_path(out_csv)):
+            clean_stale_temps(p)
+        kept, done = _resume_state(out_csv, run) if resume and out_csv.is_file() else ([], set())
+        return _export_locked(
+            dataset,
+            split,
+            method,
+            out_csv,
+            targets,
+            kept,
+            done,
+            run,
+            workers,
+            batch_size,
+            params,
+            seed,
+            progress,
+            on_result,
+        )
+
+
+def _write_sidecar(out_csv: Path, run: dict, done: set[tuple[int, int, int]]) -> None:
+    write_json(sidecar_path(out_csv), {"run": run, "done": sorted(done)}, indent=1)
+
+
+def _export_locked(
+    dataset: BopDataset,
+    split: str,
+    method: RegistrationMethod,
+    out_csv: Path,
+    targets: list[Target],
+    kept: list[Estimate],
+    done: set[tuple[int, int, int]],
+    run: dict,
+    workers: int,
+    batch_size: int,
+    params: CloudParams,
+    seed: int,
+    progress: Callable[[int, int], None] | None,
+    on_result: Callable[[Instance, RegistrationResult], None] | None,
+) -> ExportReport:
+    """:func:`export_dataset` once the lock is held and the earlier run's rows are known."""
+    by_image = {
+        k: [t for t in ts if (t.scene_id, t.im_id, t.obj_id) not in done]
+        for k, ts in group_by_image(targets).items()
+    }
+    todo = [k for k, ts in by_image.items() if ts]
     report = ExportReport(out_csv, n_images_skipped=len(by_image) - len(todo))
+    earlier = {(e.scene_id, e.im_id) for e in kept}  # images with rows already: their time adds up
     files = _SceneFiles(dataset, split)
     model_cache: dict[int, ObjectModel] = {}
 
@@ -280,6 +419,12 @@ def export_dataset(
         if obj_id not in model_cache:
             model_cache[obj_id] = dataset.model(obj_id)
         return model_cache[obj_id]
+
+    # every model first: a mesh in the wrong units stops the run here, with its file, not per instance
+    wanted = {t.obj_id for k in todo for t in by_image[k]}
+    known = set(dataset.obj_ids) if wanted else set()
+    for obj_id in sorted(wanted & known):
+        model(obj_id)
 
     def prepare(key: tuple[int, int]) -> _Prepared:
         return _prepare_image(dataset, split, files, by_image[key], model, params, seed)
@@ -318,13 +463,20 @@ def export_dataset(
                     rows.append(Estimate(p.scene_id, p.im_id, inst.obj_id, float(r.score), r.R, r.t))
                     if on_result:
                         on_result(inst, r)
+                if rows and (p.scene_id, p.im_id) in earlier:  # BOP: one time per image, all its rows
+                    same = [e for e in kept if (e.scene_id, e.im_id) == (p.scene_id, p.im_id)]
+                    image_s += same[0].time
+                    for e in same:
+                        e.time = image_s
                 for e in rows:
                     e.time = image_s
                 new_rows += rows
                 report.n_images += 1
+                done.update((t.scene_id, t.im_id, t.obj_id) for t in p.targets)
             kept += new_rows
             report.n_rows += len(new_rows)
             write_results(out_csv, kept)  # whole images, atomically
+            _write_sidecar(out_csv, run, done)  # after the rows: a target marked done has its rows
             for _ in chunk:
                 n_done += 1
                 if progress:
@@ -332,6 +484,7 @@ def export_dataset(
     finally:
         if pool:
             pool.shutdown(cancel_futures=True)
-    if not out_csv.is_file():
+    if not out_csv.is_file() or not sidecar_path(out_csv).is_file():
         write_results(out_csv, kept)  # nothing to do: still leave a valid (header-only) CSV
+        _write_sidecar(out_csv, run, done)
     return report

@@ -37,8 +37,8 @@ def test_export_writes_a_valid_csv_reports_failures_and_resumes(tiny_root, tmp_p
     assert "valid depth pixels" in text and "image not found" in text  # reasons, grouped
     assert "median ms per instance" in text and "cloud" in text and "register" in text
     before = csv.read_text()
-    assert main(args) == 0  # resume: images with rows are skipped, the CSV is unchanged
-    assert "2 already in the CSV" in capsys.readouterr().out
+    assert main(args) == 0  # resume: every target is done (failed ones too), the CSV is unchanged
+    assert "4 done before (resumed)" in capsys.readouterr().out
     assert csv.read_text() == before
 
 

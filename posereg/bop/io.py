@@ -33,6 +33,9 @@ __all__ = [
     "write_mask",
     "write_model_ply",
     "parse_K",
+    "check_K",
+    "merge_targets",
+    "model_units_warning",
 ]
 
 
@@ -138,10 +141,12 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
         raise input_error(path, "not a triangle mesh (no faces)")
     if not np.all(np.isfinite(vertices)):
         raise input_error(path, "mesh has non-finite vertices")
-    if info is None:
-        from posereg.geometry.transforms import diameter_of
+    from posereg.geometry.transforms import diameter_of
 
+    if info is None:
         info = {"diameter": diameter_of(vertices), "symmetries_discrete": [], "symmetries_continuous": []}
+    else:
+        _check_units(path, diameter_of(vertices), float(info["diameter"]))
     return ObjectModel(
         obj_id=int(obj_id),
         vertices=vertices,
@@ -151,6 +156,33 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
         symmetries_continuous=list(info.get("symmetries_continuous", [])),
         path=path,
     )
+
+
+# The mesh's own diameter may differ from models_info.json's (another vertex set, rounding), never by
+# this factor: a model in metres (or cm) against a diameter in mm is 10× to 1000× off.
+UNITS_RATIO_MAX = 2.0
+METRES_EXTENT_MM = 5.0  # a mesh whose diameter is below this "mm" is almost surely in metres
+
+
+def _check_units(path: Path, mesh_mm: float, info_mm: float) -> None:
+    ratio = info_mm / max(mesh_mm, 1e-12)
+    if not (1.0 / UNITS_RATIO_MAX <= ratio <= UNITS_RATIO_MAX):
+        hint = " (the mesh looks like metres; posereg reads mm)" if ratio > 100 else ""
+        raise input_error(
+            path,
+            f"mesh diameter {mesh_mm:.4g} does not match models_info.json's {info_mm:.4g} mm"
+            f"{hint}: wrong units?",
+        )
+
+
+def model_units_warning(model: ObjectModel) -> str | None:
+    """A warning when a mesh read without models_info.json looks like it is in metres, else None."""
+    if model.diameter < METRES_EXTENT_MM:
+        return (
+            f"{model.path}: the mesh is {model.diameter:.3g} across; posereg reads models in mm, "
+            "so this looks like metres (scale it by 1000)"
+        )
+    return None
 
 
 def parse_K(values: Any, where: str | Path | None = None) -> np.ndarray:
@@ -170,18 +202,54 @@ def parse_K(values: Any, where: str | Path | None = None) -> np.ndarray:
         raise input_error(where, "camera intrinsics hold a non-finite number")
     if K[0, 0] <= 0 or K[1, 1] <= 0:
         raise input_error(where, f"focal length must be positive (fx={K[0, 0]}, fy={K[1, 1]})")
+    if not (np.allclose(K[2], [0.0, 0.0, 1.0]) and K[1, 0] == 0.0):
+        raise input_error(
+            where,
+            f"camera intrinsics must be row-major [fx 0 cx; 0 fy cy; 0 0 1], got bottom row "
+            f"{' '.join(f'{v:g}' for v in K[2])} and K[1,0] = {K[1, 0]:g} (column order?)",
+        )
     return K
 
 
-def read_scene_camera(path: str | Path) -> dict[int, Camera]:
-    """scene_camera.json → {im_id: Camera}."""
+# A focal length outside these multiples of the larger image side is a field of view above ~170° or
+# below ~1°: a K in other units or for another resolution, not a real camera.
+FOCAL_RANGE_REL = (0.05, 50.0)
+
+
+def check_K(K: np.ndarray, width: int, height: int, where: str | Path | None = None) -> None:
+    """Refuse intrinsics that cannot belong to a ``width`` × ``height`` image: the principal point
+    outside the image, or focal lengths implausible for its size (see FOCAL_RANGE_REL)."""
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0.0 <= cx <= width and 0.0 <= cy <= height):
+        raise input_error(where, f"principal point ({cx:g}, {cy:g}) lies outside the {width}x{height} image")
+    lo, hi = (r * max(width, height) for r in FOCAL_RANGE_REL)
+    if not (lo <= fx <= hi and lo <= fy <= hi):
+        raise input_error(
+            where,
+            f"focal lengths fx={fx:g}, fy={fy:g} are implausible for a {width}x{height} image "
+            f"(expected {lo:g} to {hi:g} px)",
+        )
+
+
+def read_scene_camera(path: str | Path, depth_scale: float | None = None) -> dict[int, Camera]:
+    """scene_camera.json → {im_id: Camera}.
+
+    depth_scale is required, as the BOP format requires it (a missing one is not 1: YCB-V's is 0.1);
+    ``depth_scale`` given explicitly (register's --depth-scale) replaces it and may stand in for it."""
     path = Path(path)
     out = {}
     for im_id, e in _int_keys(path, load_json(path)).items():
         if "cam_K" not in _entry(path, f"image {im_id}", e):
             raise input_error(path, f"image {im_id} has no cam_K")
         K = parse_K(_matrix(path, f"image {im_id} cam_K", e["cam_K"], (9,)), f"{path} (image {im_id})")
-        scale = _number(path, f"image {im_id} depth_scale", e.get("depth_scale", 1.0))
+        if depth_scale is None and "depth_scale" not in e:
+            raise input_error(
+                path,
+                f"image {im_id} has no depth_scale (the BOP format requires it; register: --depth-scale)",
+            )
+        scale = _number(
+            path, f"image {im_id} depth_scale", e["depth_scale"] if depth_scale is None else depth_scale
+        )
         if scale <= 0:
             raise input_error(path, f"image {im_id} has depth_scale {scale}")
         out[im_id] = Camera(K=K, depth_scale=scale, width=e.get("width"), height=e.get("height"))
@@ -248,12 +316,24 @@ def read_targets(path: str | Path) -> list[Target]:
     if not isinstance(data, list):
         raise input_error(path, "expected a JSON list of targets")
     try:
-        return [
+        targets = [
             Target(int(e["scene_id"]), int(e["im_id"]), int(e["obj_id"]), int(e.get("inst_count", 1)))
             for e in data
         ]
     except (KeyError, TypeError, ValueError) as e:
         raise input_error(path, f"malformed target entry ({type(e).__name__}: {e})") from None
+    return merge_targets(targets)
+
+
+def merge_targets(targets: list[Target]) -> list[Target]:
+    """One target per (scene, image, object), first-seen order, the largest inst_count of its
+    duplicates (a target listed twice would otherwise be estimated, and written, twice)."""
+    merged: dict[tuple[int, int, int], Target] = {}
+    for t in targets:
+        key = (t.scene_id, t.im_id, t.obj_id)
+        if key not in merged or t.inst_count > merged[key].inst_count:
+            merged[key] = t if key not in merged else Target(*key, t.inst_count)
+    return list(merged.values())
 
 
 def read_image(path: str | Path) -> np.ndarray:

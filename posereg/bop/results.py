@@ -60,9 +60,20 @@ def parse_results(path: str | Path, text: str) -> list[Estimate]:
 def read_results(path: str | Path) -> list[Estimate]:
     """Read a BOP results CSV, validating every row."""
     path = Path(path)
+    return parse_results(path, read_text(path))
+
+
+def read_text(path: str | Path) -> str:
+    """A results file's text; a missing, unreadable or non-UTF-8 file is a one-line error."""
+    path = Path(path)
     if not path.is_file():
         raise input_error(path, "results file not found")
-    return parse_results(path, path.read_text(encoding="utf-8"))
+    try:
+        return path.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise input_error(path, f"not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8") from None
+    except OSError as e:
+        raise input_error(path, f"cannot read ({e.strerror or e})") from None
 
 
 def format_row(e: Estimate) -> str:

@@ -1,6 +1,7 @@
 """Command-line shell over the library: parse, call the API, print. No logic of its own.
 
-User errors (:class:`~posereg.errors.PoseregError`) print one line on stderr and exit with 2.
+User errors (:class:`~posereg.errors.PoseregError`) print one line on stderr and exit with 2; so do an
+``OSError`` or ``UnicodeDecodeError`` that escaped the checks (a safety net: readers name the file first).
 """
 
 from __future__ import annotations
@@ -38,6 +39,17 @@ def main(argv: list[str] | None = None) -> int:
         return int(rv) if isinstance(rv, int) else 0
     except PoseregError as e:
         err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
+        return 2
+    except OSError as e:  # a file the checks could not foresee (disk full, permissions changed mid-run)
+        where = f"{e.filename}: " if e.filename else ""
+        err_console.print(f"[bold red]error:[/] {where}{e.strerror or e}", highlight=False, soft_wrap=True)
+        return 2
+    except UnicodeDecodeError as e:
+        err_console.print(
+            f"[bold red]error:[/] a file is not UTF-8 text ({e.reason} at byte {e.start})",
+            highlight=False,
+            soft_wrap=True,
+        )
         return 2
     except _EXIT as e:
         return int(e.exit_code)

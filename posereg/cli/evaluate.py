@@ -8,8 +8,10 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from posereg.bop.dataset import BopDataset
+from posereg.bop.results import read_text
 from posereg.cli.app import app, console, err_console
 from posereg.errors import PoseregError
+from posereg.fsutil import check_output_dir
 from posereg.metrics import ALL_METRICS, BOP_METRICS, Scores, evaluate
 from posereg.metrics.bootstrap import DRAWS, Interval, ar_difference, ar_interval
 from posereg.metrics.plots import plot_per_object, plot_recall_curves
@@ -26,12 +28,32 @@ def _parse_metrics(text: str) -> list[str]:
     return names
 
 
+def labels(paths: list[Path]) -> list[str]:
+    """A distinct label per input: its file stem, with as many parent folders as it takes to tell inputs
+    apart (runs/a/x.csv, runs/b/x.csv → a/x, b/x); the same file given twice gets #2, #3."""
+    parts = [p.resolve().with_suffix("").parts for p in paths]
+    out = [p.stem for p in paths]
+    for depth in range(2, max((len(q) for q in parts), default=1) + 1):
+        if len(set(out)) == len(out):
+            break
+        out = [
+            "/".join(q[-depth:]) if sum(o == x for x in out) > 1 else o
+            for q, o in zip(parts, out, strict=True)
+        ]
+    seen: dict[str, int] = {}
+    for i, o in enumerate(out):
+        seen[o] = seen.get(o, 0) + 1
+        if seen[o] > 1:
+            out[i] = f"{o}#{seen[o]}"
+    return out
+
+
 def _unique_names(all_scores: list[Scores], paths: list[Path]) -> None:
-    """Methods named alike (same CSV prefix) are told apart by their file stem."""
+    """Methods named alike (same CSV prefix) are told apart by their input's label (see :func:`labels`)."""
     names = [s.method for s in all_scores]
-    for s, p in zip(all_scores, paths, strict=True):
+    for s, label in zip(all_scores, labels(paths), strict=True):
         if names.count(s.method) > 1:
-            s.method = p.stem
+            s.method = label
 
 
 def _print_wide(table) -> None:
@@ -104,6 +126,10 @@ def evaluate_cmd(
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")
     if draws < 0:
         raise PoseregError(f"--draws must be ≥ 0, got {draws}")
+    if out is not None:
+        check_output_dir(out, "--out")
+    for path in results:  # every input readable before the first is scored
+        read_text(path)
     ds = BopDataset(root, dataset)
     all_scores: list[Scores] = []
     for path in results:
@@ -147,8 +173,9 @@ def evaluate_cmd(
 
     intervals = _intervals(all_scores, draws, seed) if draws else {}
     if out is not None:
-        for s, path in zip(all_scores, results, strict=True):
-            d = out if len(all_scores) == 1 else out / path.stem
+        folders = [label.replace("/", "-").replace("#", "-") for label in labels(results)]
+        for s, folder in zip(all_scores, folders, strict=True):
+            d = out if len(all_scores) == 1 else out / folder
             write_scores_json(d / "scores.json", s, intervals.get(s.method))
             write_errors_csv(d / "errors.csv", s)
             plot_per_object(s, d)

@@ -3,12 +3,15 @@
     posereg bop-export --root BOP_ROOT --dataset DS --split test --method ransac+icp --out RESULTS.csv
         [--all] [--workers W] [--batch-size B] [--no-resume] [--checkpoint RUN_DIR/best.pt]
 
-Resumable: images already in RESULTS.csv are skipped; the CSV is rewritten atomically after each batch
-of whole images. Bad instances are reported as failures (no row), not errors.
+Resumable: targets already done (RESULTS.csv.json records them, with the method, its options and the
+checkpoint's hash) are skipped, and a CSV made by another method or run is refused; the CSV is rewritten
+atomically after each batch of whole images, under a lock. Bad instances are reported as failures (no
+row), not errors.
 """
 
 from __future__ import annotations
 
+import hashlib
 import os
 from collections import Counter
 from pathlib import Path
@@ -24,8 +27,45 @@ from rich.progress import (
 )
 from rich.table import Table
 
+from posereg.bop import io
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
+from posereg.fsutil import check_output, check_output_dir
+from posereg.methods.base import RegistrationMethod
+
+
+def provenance(options: mo.MethodOptions, method: RegistrationMethod) -> dict:
+    """What, besides the dataset, decides the rows: the options that change poses and the checkpoint's
+    SHA-256 (not its path: a retrained best.pt at the same path is another method)."""
+    ckpt = method_checkpoint(method)
+    return {
+        "options": {
+            "icp": options.icp,
+            "icp_candidates": options.icp_candidates,
+            "icp_keep": options.icp_keep,
+            "hypotheses": options.hypotheses,
+            "precision": options.precision,
+        },
+        "checkpoint_sha256": None if ckpt is None else file_sha256(ckpt),
+    }
+
+
+def method_checkpoint(method: RegistrationMethod) -> Path | None:
+    """The checkpoint file of a learned method, or of the method a refinement wraps; None otherwise."""
+    m: object | None = method
+    while m is not None:
+        if getattr(m, "checkpoint", None) is not None:
+            return Path(m.checkpoint)
+        m = getattr(m, "method", None)
+    return None
+
+
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def _reason_kind(reason: str) -> str:
@@ -51,7 +91,9 @@ def bop_export(
     ),
     workers: int = typer.Option(1, "--workers", help="Threads that read images and build target clouds."),
     batch_size: int = typer.Option(16, "--batch-size", help="Instances per batched registration call."),
-    resume: bool = typer.Option(True, "--resume/--no-resume", help="Skip images already in the CSV."),
+    resume: bool = typer.Option(
+        True, "--resume/--no-resume", help="Skip targets already done by the same run (RESULTS.csv.json)."
+    ),
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
     icp: mo.UseICP = False,
@@ -68,14 +110,19 @@ def bop_export(
     from posereg.bop.results import method_file_name
     from posereg.pipeline import export_dataset
 
+    folder = out.endswith(("/", os.sep)) or Path(out).is_dir()
+    (check_output_dir if folder else check_output)(Path(out), "--out")
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
-    meth = mo.MethodOptions(
+    if targets is not None:
+        io.read_targets(targets)  # fail early on a bad targets file
+    options = mo.MethodOptions(
         method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
-    ).build()
+    )
+    meth = options.build()
     out_csv = Path(out)
-    if out.endswith(("/", os.sep)) or out_csv.is_dir():
+    if folder:
         out_csv = out_csv / method_file_name(meth.name, ds.name, split)
 
     columns = (
@@ -103,10 +150,11 @@ def bop_export(
             resume=resume,
             seed=seed,
             progress=progress,
+            provenance=provenance(options, meth),
         )
 
     summary = Table(title=f"{meth.name} → {out_csv}", show_header=False)
-    summary.add_row("images", f"{report.n_images} done, {report.n_images_skipped} already in the CSV")
+    summary.add_row("images", f"{report.n_images} done, {report.n_images_skipped} done before (resumed)")
     summary.add_row("targets", str(report.n_targets))
     summary.add_row("instances", f"{report.n_instances} attempted, {report.n_rows} rows written")
     summary.add_row("failures", str(len(report.failures)))

@@ -18,14 +18,15 @@ from rich.table import Table
 from posereg.bop import io
 from posereg.bop.types import Camera
 from posereg.cli import method_options as mo
-from posereg.cli.app import app, console
+from posereg.cli.app import app, console, err_console
 from posereg.errors import PoseregError, input_error
-from posereg.fsutil import write_json
+from posereg.fsutil import check_output, write_json
 from posereg.geometry.clouds import CloudParams
 
 
-def parse_camera(K: str | None, camera: str | None) -> Camera:
-    """``--K fx,fy,cx,cy`` (or 9 numbers) or ``--camera scene_camera.json[:IM_ID]`` → Camera."""
+def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = None) -> Camera:
+    """``--K fx,fy,cx,cy`` (or 9 numbers) or ``--camera scene_camera.json[:IM_ID]`` → Camera
+    (``depth_scale``, --depth-scale, overrides the camera file's)."""
     if (K is None) == (camera is None):
         raise PoseregError(
             "give the intrinsics with exactly one of --K fx,fy,cx,cy or --camera scene_camera.json"
@@ -37,7 +38,7 @@ def parse_camera(K: str | None, camera: str | None) -> Camera:
             raise input_error("--K", f"{K!r} is not a comma-separated list of numbers") from None
         return Camera(io.parse_K(values, "--K"))
     path, _, im = camera.rpartition(":") if ":" in camera and not Path(camera).is_file() else (camera, "", "")
-    cams = io.read_scene_camera(path)
+    cams = io.read_scene_camera(path, depth_scale)
     if im:
         try:
             im_id = int(im)
@@ -49,6 +50,10 @@ def parse_camera(K: str | None, camera: str | None) -> Camera:
     if len(cams) != 1:
         raise input_error(path, f"holds {len(cams)} images: choose one with {path}:IM_ID")
     return next(iter(cams.values()))
+
+
+# How far from orthonormal an --init rotation may be (BOP GT is stored with ~1e-6 rounding).
+ROTATION_TOL = 1e-3
 
 
 def read_init(path: Path) -> np.ndarray:
@@ -63,6 +68,9 @@ def read_init(path: Path) -> np.ndarray:
         ) from None
     if not (np.all(np.isfinite(R)) and np.all(np.isfinite(t))):
         raise input_error(path, "initial pose holds a non-finite number")
+    off = float(np.abs(R.T @ R - np.eye(3)).max())
+    if off > ROTATION_TOL or np.linalg.det(R) <= 0:
+        raise input_error(path, f"R is not a rotation (|RᵀR − I| = {off:.3g}, det = {np.linalg.det(R):.3g})")
     T = np.eye(4)
     T[:3, :3], T[:3, 3] = R, t
     return T
@@ -115,15 +123,21 @@ def register(
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
     from posereg.pipeline import estimate_pose
 
-    cam = parse_camera(K, camera)
+    if depth_scale is not None and (not np.isfinite(depth_scale) or depth_scale <= 0):
+        raise input_error("--depth-scale", f"must be positive, got {depth_scale}")
+    for path, what in ((out, "--out"), (overlay, "--overlay")):
+        if path is not None:
+            check_output(path, what)
+    cam = parse_camera(K, camera, depth_scale)
     scale = depth_scale if depth_scale is not None else cam.depth_scale
-    if not np.isfinite(scale) or scale <= 0:
-        raise input_error("--depth-scale", f"must be positive, got {scale}")
     depth_mm = io.read_depth(depth, scale)  # (H, W) mm
+    io.check_K(cam.K, depth_mm.shape[1], depth_mm.shape[0], "--K" if K is not None else camera)
     mask_b = io.read_mask(mask, depth_mm.shape)  # (H, W) bool
     if not mask_b.any():
         raise input_error(mask, "mask is empty")
     obj = io.read_model(model, 0)
+    if (warning := io.model_units_warning(obj)) is not None:
+        err_console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
     T0 = read_init(init) if init is not None else None
     image = io.read_image(rgb) if rgb is not None else None
     if image is not None and image.shape[:2] != depth_mm.shape:

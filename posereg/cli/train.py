@@ -151,6 +151,8 @@ def train(
 
     if workers < 0:
         raise input_error(None, f"--workers must be ≥ 0, got {workers}")
+    if max_minutes is not None and not max_minutes > 0:  # 0 is not "no limit": leave the option out
+        raise input_error(None, f"--max-minutes must be > 0, got {max_minutes}")
     radii = None
     if fpfh_radius_normal is not None or fpfh_radius_feature is not None:
         from posereg.models.config import ModelConfig
@@ -215,7 +217,7 @@ def train(
             resume=resume,
             init=init,
             workers=workers,
-            max_seconds=max_minutes * 60 if max_minutes else None,
+            max_seconds=None if max_minutes is None else max_minutes * 60,
             callback=on_step,
             check=check_cache,
         )

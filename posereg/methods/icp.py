@@ -15,6 +15,7 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
+from posereg.errors import PoseregError
 from posereg.methods.base import (
     FRONT_OFFSET_REL,
     RegistrationMethod,
@@ -188,8 +189,10 @@ def run_icp(
     distances_mm: tuple[float, ...],
     mode: str = "point",
     max_iterations: int = 30,
-) -> tuple[np.ndarray, _REG.RegistrationResult]:
-    """Coarse-to-fine ICP (one stage per distance); returns the model→camera pose and the last result."""
+) -> tuple[np.ndarray, _REG.RegistrationResult | None]:
+    """Coarse-to-fine ICP (one stage per distance) → the model→camera pose and the result of the stage
+    that gave it: the last stage with support (≥ 3 correspondences), so its fitness describes the
+    returned pose. None (and the start pose) when no stage found any support."""
     if mode == "point":
         estimation = _REG.TransformationEstimationPointToPoint()
     elif mode == "plane":
@@ -200,13 +203,13 @@ def run_icp(
         relative_fitness=1e-6, relative_rmse=1e-6, max_iteration=max_iterations
     )
     T = invert(np.asarray(init_model_to_cam, np.float64))  # camera → model
-    res = None
+    assert distances_mm, "distances_mm must not be empty"
+    kept = None
     for dist in distances_mm:
         res = _REG.registration_icp(scene, surface, float(dist), T, estimation, criteria)
         if len(res.correspondence_set) >= 3:  # keep the last pose that had support
-            T = np.asarray(res.transformation)
-    assert res is not None, "distances_mm must not be empty"
-    return invert(T), res
+            T, kept = np.asarray(res.transformation), res
+    return invert(T), kept
 
 
 def centroid_init(
@@ -269,6 +272,11 @@ class ICPMethod(RegistrationMethod):
             else np.asarray(init, np.float64)
         )
         T, res = run_icp(scene, surface, T0, distances, self.mode, self.max_iterations)
+        if res is None:
+            raise PoseregError(
+                f"ICP found no correspondences within {max(distances):.0f} mm of the start pose "
+                "(a wrong --init, K, depth scale or model units?)"
+            )
         t2 = time.perf_counter()
         return RegistrationResult(
             R=T[:3, :3].copy(),

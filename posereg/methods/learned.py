@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -110,6 +111,7 @@ class LearnedMethod(RegistrationMethod):
         precision: str = "auto",
     ):
         self.device = resolve_device(device)
+        self.checkpoint = Path(checkpoint)
         if self.device.type == "cpu":
             keep_freed_memory()
         self.model, self.config, info = load_checkpoint(checkpoint, self.device)
@@ -127,15 +129,32 @@ class LearnedMethod(RegistrationMethod):
             raise PoseregError(f"threads must be ≥ 1, got {threads}")
         self.threads = threads if self.device.type == "cpu" else None  # intra-op threads of CPU forwards
         self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", 1.0 / 15.0))
-        self._sources: dict[int, np.ndarray] = {}
+        self._sources: dict[tuple[int, bytes], np.ndarray] = {}
+        self._keys: dict[int, tuple[ObjectModel, tuple[int, bytes]]] = {}  # id(model) → (model, key)
+
+    def _source_key(self, model: ObjectModel) -> tuple[int, bytes]:
+        """obj_id and a digest of the mesh: two meshes under one obj_id (the CLI loads every model as 0)
+        never share a cloud. The digest is computed once per model object."""
+        hit = self._keys.get(id(model))
+        if hit is not None and hit[0] is model:
+            return hit[1]
+        h = hashlib.blake2b(digest_size=16)
+        for a in (model.vertices, model.faces):
+            a = np.ascontiguousarray(a)
+            h.update(str((a.dtype, a.shape)).encode())
+            h.update(a.tobytes())
+        key = (int(model.obj_id), h.digest())
+        self._keys[id(model)] = (model, key)
+        return key
 
     def source_for(self, model: ObjectModel) -> np.ndarray:
-        """The object's source cloud (M, 3) mm, drawn once per object (deterministic under the seed)."""
-        if model.obj_id not in self._sources:
+        """The object's source cloud (M, 3) mm, drawn once per mesh (deterministic under the seed)."""
+        key = self._source_key(model)
+        if key not in self._sources:
             rng = np.random.default_rng([self.seed, model.obj_id])
             params = CloudParams(n_source=self.config.n_source)
-            self._sources[model.obj_id] = source_cloud(model.vertices, model.faces, rng, params)
-        return self._sources[model.obj_id]
+            self._sources[key] = source_cloud(model.vertices, model.faces, rng, params)
+        return self._sources[key]
 
     def _target_indices(self, n_points: int) -> np.ndarray:
         """Which of the target's points the network sees (N of them; with replacement only when short).

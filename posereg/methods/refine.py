@@ -49,6 +49,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from posereg.bop.types import ObjectModel
+from posereg.errors import PoseregError
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, run_icp, scene_cloud
 from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
@@ -138,6 +139,8 @@ class Refined(RegistrationMethod):
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
             T, _ = run_icp(scene, surface, T, (d_final,), self.mode, self.max_iterations)
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
+        if fitness <= 0.0:  # no scene point near the model: a pose, but not one the data supports
+            raise PoseregError(f"ICP found no correspondences within {d:.0f} mm of the refined pose")
         dt = time.perf_counter() - t0
         return RegistrationResult(
             R=T[:3, :3].copy(),

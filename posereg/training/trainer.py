@@ -42,7 +42,7 @@ from posereg.data.cache import PairCache
 from posereg.data.pairs import PairDataset
 from posereg.data.rendered import OnlineData, RenderedPairs
 from posereg.errors import PoseregError, input_error
-from posereg.fsutil import atomic_write, write_json
+from posereg.fsutil import atomic_write, clean_stale_temps, file_lock, write_json
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.losses import nll_loss, svd_loss
 from posereg.models.dcp import build_model, matches_from_log_assignment, pose_from_matches
@@ -117,18 +117,37 @@ def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[to
     return svd_loss(log_p, batch["source"], batch["target"], batch["R"], batch["t"]), log_p
 
 
+def all_ranks_true(flag: bool, device: torch.device) -> bool:
+    """Whether ``flag`` holds on every rank (all-reduce MIN); the flag itself without a process group."""
+    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
+        return flag
+    t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=device)
+    dist.all_reduce(t, op=dist.ReduceOp.MIN)
+    return bool(t.item())
+
+
+def any_rank_true(flag: bool, device: torch.device) -> bool:
+    """Whether ``flag`` holds on some rank (all-reduce MAX), e.g. one rank's time limit stops them all."""
+    return not all_ranks_true(not flag, device)
+
+
 def train_step(
     model: nn.Module, optimizer: torch.optim.Optimizer, batch: dict, config: TrainConfig
 ) -> float | None:
-    """One Adam step; returns the loss, or None when the loss or a gradient was non-finite (step skipped)."""
+    """One Adam step; returns the loss, or None when the loss or a gradient was non-finite (step skipped).
+
+    Under DDP every rank takes the same decision: a non-finite loss on one rank skips the step on all
+    before backward (whose gradient all-reduce the others would otherwise wait in for ever); gradients
+    are averaged, so the gradient check agrees by itself, and is all-reduced anyway."""
     model.train()
     optimizer.zero_grad(set_to_none=True)
     loss, _ = compute_loss(model, batch, config)
-    if not torch.isfinite(loss):
+    device = loss.device
+    if not all_ranks_true(bool(torch.isfinite(loss)), device):
         return None
     loss.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
-    if not all(torch.isfinite(g).all() for g in grads):
+    if not all_ranks_true(all(bool(torch.isfinite(g).all()) for g in grads), device):
         optimizer.zero_grad(set_to_none=True)
         return None
     optimizer.step()
@@ -271,6 +290,9 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr * (config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * f)))
 
 
+RUN_FILES = ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "config.json", "summary.json")
+
+
 def train(
     data: PairCache | OnlineData,
     config: TrainConfig,
@@ -288,8 +310,55 @@ def train(
 
     data: a prepare cache, or :class:`~posereg.data.rendered.OnlineData` (pairs rendered on the fly).
     init: a checkpoint whose weights the run starts from (ignored when ``resume`` continues a run).
-    check: a cache (e.g. real frames) also scored at every validation, logged as ``check_*``."""
+    check: a cache (e.g. real frames) also scored at every validation, logged as ``check_*``.
+    max_seconds: stop (validate + checkpoint) after this long; must be > 0 (None: no limit).
+
+    Rank 0 holds an advisory lock on RUN_DIR/.lock for the whole run, so a second run on the same
+    folder fails at once, and removes the temp files a killed run left."""
     run_dir = Path(run_dir)
+    if max_seconds is not None and not max_seconds > 0:
+        raise PoseregError(f"the time limit must be > 0 seconds, got {max_seconds}")
+    with contextlib.ExitStack() as held:
+        if _dist_from_env().main:
+            _check_writable(run_dir)
+            held.enter_context(file_lock(run_dir / ".lock", run_dir))
+            for name in RUN_FILES:
+                clean_stale_temps(run_dir / name)
+            metrics = run_dir / "metrics.jsonl"
+            if resume and not (run_dir / "last.pt").exists() and metrics.is_file() and metrics.stat().st_size:
+                raise input_error(
+                    run_dir,
+                    "--resume: no last.pt to continue from, but metrics.jsonl holds a run; "
+                    "restore last.pt or pick another --out (nothing was changed)",
+                )
+        return _train(
+            data,
+            config,
+            run_dir,
+            device=device,
+            resume=resume,
+            init=init,
+            workers=workers,
+            max_seconds=max_seconds,
+            callback=callback,
+            check=check,
+        )
+
+
+def _train(
+    data: PairCache | OnlineData,
+    config: TrainConfig,
+    run_dir: str | Path,
+    *,
+    device: str = "auto",
+    resume: bool = False,
+    init: str | Path | None = None,
+    workers: int = 0,
+    max_seconds: float | None = None,
+    callback: Callable[[dict], None] | None = None,
+    check: PairCache | None = None,
+) -> TrainResult:
+    """:func:`train` once the run folder is locked."""
     dinfo = _dist_from_env()
     if dinfo.world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
@@ -297,9 +366,6 @@ def train(
     if dev.type == "cuda" and dinfo.world > 1:
         dev = torch.device("cuda", dinfo.local_rank)
         torch.cuda.set_device(dev)
-    if dinfo.main:
-        _check_writable(run_dir)
-
     last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
     ckpt = None
     if resume and last_path.exists():
@@ -401,7 +467,8 @@ def train(
             skipped += 1
         else:
             window.append(loss)
-        stop = max_seconds is not None and time.perf_counter() - t0 > max_seconds
+        # every rank stops at the same step: a per-rank clock would leave the others in the next all-reduce
+        stop = any_rank_true(max_seconds is not None and time.perf_counter() - t0 > max_seconds, dev)
         row = None
         if dinfo.main and (step % config.log_every == 0 or step == config.iterations or stop):
             row = {
