@@ -20,6 +20,7 @@ from rich.table import Table
 
 from posereg.cli.app import app, console
 from posereg.errors import PoseregError, input_error
+from posereg.fsutil import check_output_dir
 
 DEFAULT_CACHE_DIR = Path("work") / "cache"
 _GENERATOR_ONLY = ("--models", "--scenes", "--images-per-scene", "--overwrite")
@@ -135,6 +136,7 @@ def prepare(
             raise PoseregError(
                 "prepare synth needs --out DIR (to write the dataset) or --root (to build a cache)"
             )
+        check_output_dir(out, "--out")
         _generate(out, models, scenes, images_per_scene, seed, overwrite)
         return
     if root is None:
@@ -184,8 +186,7 @@ def _build(
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     out = out or DEFAULT_CACHE_DIR / f"{dataset}-{split}"
-    if out.exists() and not out.is_dir():
-        raise input_error(out, "exists and is not a folder")
+    check_output_dir(out, "--out")  # before the images are read, not when the cache is saved
     with _progress() as bar:
         task = bar.add_task(f"{dataset} {split}", total=None)
         cache, report = build_cache(
