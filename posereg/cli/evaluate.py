@@ -32,14 +32,13 @@ def labels(paths: list[Path]) -> list[str]:
     """A distinct label per input: its file stem, with as many parent folders as it takes to tell inputs
     apart (runs/a/x.csv, runs/b/x.csv → a/x, b/x); the same file given twice gets #2, #3."""
     parts = [p.resolve().with_suffix("").parts for p in paths]
-    out = [p.stem for p in paths]
-    for depth in range(2, max((len(q) for q in parts), default=1) + 1):
-        if len(set(out)) == len(out):
-            break
-        out = [
-            "/".join(q[-depth:]) if sum(o == x for x in out) > 1 else o
-            for q, o in zip(parts, out, strict=True)
-        ]
+    out = []
+    for q in parts:
+        others = [r for r in parts if r[-1] == q[-1] and r != q]  # same stem, another file
+        depth = 1
+        while any(r[-depth:] == q[-depth:] for r in others):
+            depth += 1
+        out.append("/".join(q[-depth:]))
     seen: dict[str, int] = {}
     for i, o in enumerate(out):
         seen[o] = seen.get(o, 0) + 1
