@@ -62,13 +62,20 @@ def parse_results(path: str | Path, text: str, allow_nonfinite_pose: bool = Fals
 def read_results(path: str | Path, allow_nonfinite_pose: bool = False) -> list[Estimate]:
     """Read a BOP results CSV, validating every row (see :func:`parse_results`)."""
     path = Path(path)
+    return parse_results(path, read_text(path), allow_nonfinite_pose)
+
+
+def read_text(path: str | Path) -> str:
+    """A results file's text; a missing, unreadable or non-UTF-8 file is a one-line error."""
+    path = Path(path)
     if not path.is_file():
         raise input_error(path, "results file not found")
     try:
-        text = path.read_text(encoding="utf-8")
+        return path.read_text(encoding="utf-8")
     except UnicodeDecodeError as e:
-        raise input_error(path, f"not a UTF-8 text file ({e.reason} at byte {e.start})") from None
-    return parse_results(path, text, allow_nonfinite_pose)
+        raise input_error(path, f"not UTF-8 text ({e.reason} at byte {e.start}); save it as UTF-8") from None
+    except OSError as e:
+        raise input_error(path, f"cannot read ({e.strerror or e})") from None
 
 
 def format_row(e: Estimate) -> str:
