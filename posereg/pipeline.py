@@ -23,6 +23,7 @@ import numpy as np
 
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.detections import DetectionIndex, detection_mask
 from posereg.bop.results import read_results, write_results
 from posereg.bop.types import Estimate, ObjectModel, Target
 from posereg.errors import PoseregError, input_error
@@ -76,15 +77,19 @@ def _check_finite(res: RegistrationResult, where: str) -> None:
 
 @dataclass(frozen=True)
 class Instance:
-    """One GT instance to register: its image, object and index in scene_gt (= mask file index)."""
+    """One instance to register: its image, object, index in scene_gt (= mask file index; -1 when the mask
+    is a detection's), rank among its target's instances, and the detection's index in its file (or -1)."""
 
     scene_id: int
     im_id: int
     obj_id: int
     gt_index: int
+    rank: int = 0
+    detection: int = -1
 
     def __str__(self) -> str:
-        return f"scene {self.scene_id} image {self.im_id} obj {self.obj_id} (gt {self.gt_index})"
+        which = f"detection {self.detection}" if self.detection >= 0 else f"gt {self.gt_index}"
+        return f"scene {self.scene_id} image {self.im_id} obj {self.obj_id} ({which})"
 
 
 @dataclass
@@ -96,6 +101,7 @@ class Failure:
     obj_id: int
     gt_index: int
     reason: str
+    detection: int = -1  # the detection's index in its file, when the instance came from one
 
 
 @dataclass
@@ -130,8 +136,9 @@ class _Prepared:
 
 
 def instance_seed(seed: int, inst: Instance) -> np.random.Generator:
-    """A generator per instance, so clouds do not depend on order, workers or resumption."""
-    return np.random.default_rng([seed, inst.scene_id, inst.im_id, inst.gt_index])
+    """A generator per instance, so clouds do not depend on order, workers or resumption; by rank within
+    its target, not by GT index, so a detection and the GT mask it equals give the same cloud."""
+    return np.random.default_rng([seed, inst.scene_id, inst.im_id, inst.obj_id, inst.rank])
 
 
 class _SceneFiles:
@@ -173,6 +180,41 @@ def pick_instances(gts: list, infos: list | None, obj_id: int, inst_count: int) 
     return sorted(idx[: max(inst_count, 1)])
 
 
+def _masks(
+    dataset: BopDataset,
+    split: str,
+    t: Target,
+    gts: list,
+    infos: list | None,
+    detections: DetectionIndex | None,
+    shape: tuple[int, int],
+) -> tuple[list[tuple[Instance, Callable[[], np.ndarray]]], Failure | None]:
+    """The instances of target ``t`` with a loader of each one's mask: the GT instances' mask_visib, or the
+    target's detections above the minimum score, best first (none: a reported failure, not a guess)."""
+    sid, im, obj = t.scene_id, t.im_id, t.obj_id
+    if detections is None:
+        picked = pick_instances(gts, infos, obj, t.inst_count)
+        if not picked:
+            return [], Failure(sid, im, obj, -1, f"obj {obj} has no GT instance in this image")
+        return [
+            (
+                Instance(sid, im, obj, gi, rank),
+                lambda gi=gi: io.read_mask(dataset.mask_path(split, sid, im, gi), shape),
+            )
+            for rank, gi in enumerate(picked)
+        ], None
+    found = detections.of(sid, im, obj)
+    if not found:
+        return [], Failure(sid, im, obj, -1, f"obj {obj}: no detection{detections.above}")
+    out = []
+    for rank, (k, det) in enumerate(found):
+        where = f"{detections.path}: detection {k}"
+        out.append(
+            (Instance(sid, im, obj, -1, rank, k), lambda det=det, w=where: detection_mask(det, shape, w))
+        )
+    return out, None
+
+
 def _prepare_image(
     dataset: BopDataset,
     split: str,
@@ -181,6 +223,7 @@ def _prepare_image(
     models: Callable[[int], ObjectModel],
     params: CloudParams,
     seed: int,
+    detections: DetectionIndex | None = None,
 ) -> _Prepared:
     """Load depth, masks and models of one image and build every instance's target cloud."""
     sid, im = targets[0].scene_id, targets[0].im_id
@@ -199,23 +242,20 @@ def _prepare_image(
         prep.failures += [Failure(sid, im, t.obj_id, -1, str(e)) for t in targets]
         return prep
     for t in targets:
-        gt_indices = pick_instances(gts[im], infos, t.obj_id, t.inst_count)
-        if not gt_indices:
-            prep.failures.append(
-                Failure(sid, im, t.obj_id, -1, f"obj {t.obj_id} has no GT instance in this image")
-            )
-        for gi in gt_indices:
-            inst = Instance(sid, im, t.obj_id, gi)
+        instances, missing = _masks(dataset, split, t, gts[im], infos, detections, depth.shape)
+        if missing is not None:
+            prep.failures.append(missing)
+        for inst, load_mask in instances:
             try:
                 model = models(t.obj_id)
-                mask = io.read_mask(dataset.mask_path(split, sid, im, gi), depth.shape)  # (H, W) bool
+                mask = load_mask()  # (H, W) bool
                 t0 = time.perf_counter()
                 y = target_cloud(
                     depth, mask, cam.K, model.size, instance_seed(seed, inst), params, where=str(inst)
                 )
                 prep.items.append((inst, y, time.perf_counter() - t0, View(depth, mask, cam.K)))
             except PoseregError as e:
-                prep.failures.append(Failure(sid, im, t.obj_id, gi, str(e)))
+                prep.failures.append(Failure(sid, im, t.obj_id, inst.gt_index, str(e), inst.detection))
     return prep
 
 
@@ -347,6 +387,8 @@ def export_dataset(
     progress: Callable[[int, int], None] | None = None,
     on_result: Callable[[Instance, RegistrationResult], None] | None = None,
     provenance: dict | None = None,
+    detections: str | Path | None = None,
+    min_score: float | None = None,
 ) -> ExportReport:
     """Register every target of ``split`` and write a BOP results CSV; see the module docstring.
 
@@ -360,6 +402,10 @@ def export_dataset(
     parameters and ``provenance``: options, checkpoint hash) and which targets are done; ``resume``
     skips those targets and refuses a CSV made by another run. A lock file held while writing makes a
     second export to the same CSV fail at once; temp files a killed run left are removed.
+
+    detections: a BOP detections JSON (default detections / segmentations) whose masks stand for the GT
+    masks: every detection of a target's object at or above ``min_score`` is estimated (score: the
+    detector's times the fit's, :func:`combined_score`), and a target with none is a reported failure.
     """
     out_csv = Path(out_csv)
     if workers < 1 or batch_size < 1:
@@ -367,6 +413,13 @@ def export_dataset(
     check_output(out_csv, "results CSV")
     targets = dataset.all_targets(split) if all_instances else dataset.targets(split, targets_path)
     params = params or CloudParams(erode_mask=dataset.preset.erode_mask)
+    index = DetectionIndex(detections, min_score) if detections is not None else None
+    if index is None and min_score is not None:
+        raise PoseregError("--min-score applies to --detections")
+    if index is not None:
+        check_detections(index, dataset, split)
+    if index is not None:
+        provenance = {**(provenance or {}), "detections": index.digest, "min_score": min_score}
     run = _run_identity(dataset, split, method, params, seed, provenance)
     with file_lock(lock_path(out_csv), out_csv):
         for p in (out_csv, sidecar_path(out_csv)):
@@ -387,7 +440,31 @@ def export_dataset(
             seed,
             progress,
             on_result,
+            index,
         )
+
+
+def check_detections(index: DetectionIndex, dataset: BopDataset, split: str) -> None:
+    """Every detection names an image of the split and holds a decodable RLE of that image's size (checked
+    before any work: a bad detections file is a one-line error, not a run of failures)."""
+    files = _SceneFiles(dataset, split)
+    scenes = set(dataset.scene_ids(split))
+    for k, d in enumerate(index.detections):
+        if d.scene_id not in scenes:
+            raise input_error(index.path, f"detection {k}: scene {d.scene_id} is not in split '{split}'")
+        cam = files.camera(d.scene_id).get(d.im_id)
+        if cam is None:
+            raise input_error(index.path, f"detection {k}: scene {d.scene_id} has no image {d.im_id}")
+        width = int(cam.width or dataset.preset.image_size[0])
+        height = int(cam.height or dataset.preset.image_size[1])
+        if d.size != (height, width):
+            raise input_error(
+                index.path, f"detection {k}: mask is {d.size[1]}x{d.size[0]}, the image {width}x{height}"
+            )
+        try:
+            d.mask()
+        except PoseregError as e:
+            raise input_error(index.path, f"detection {k}: bad RLE ({e})") from None
 
 
 def _write_sidecar(out_csv: Path, run: dict, done: set[tuple[int, int, int]]) -> None:
@@ -409,6 +486,7 @@ def _export_locked(
     seed: int,
     progress: Callable[[int, int], None] | None,
     on_result: Callable[[Instance, RegistrationResult], None] | None,
+    detections: DetectionIndex | None = None,
 ) -> ExportReport:
     """:func:`export_dataset` once the lock is held and the earlier run's rows are known."""
     by_image = {
@@ -433,7 +511,7 @@ def _export_locked(
         model(obj_id)
 
     def prepare(key: tuple[int, int]) -> _Prepared:
-        return _prepare_image(dataset, split, files, by_image[key], model, params, seed)
+        return _prepare_image(dataset, split, files, by_image[key], model, params, seed, detections)
 
     pool = ThreadPoolExecutor(workers) if workers > 1 else None
     prepared = pool.map(prepare, todo) if pool else map(prepare, todo)
@@ -452,7 +530,9 @@ def _export_locked(
             new_rows: list[Estimate] = []
             for p in chunk:
                 report.n_targets += p.n_targets
-                report.n_instances += len(p.items) + sum(f.gt_index >= 0 for f in p.failures)
+                report.n_instances += len(p.items) + sum(
+                    f.gt_index >= 0 or f.detection >= 0 for f in p.failures
+                )
                 report.failures += p.failures
                 rows, image_s = [], 0.0
                 for inst, _, cloud_s, _ in p.items:
@@ -466,7 +546,10 @@ def _export_locked(
                     for k, v in {**stages, "total": sum(stages.values())}.items():
                         report.stage_seconds.setdefault(k, []).append(v)
                     image_s += sum(stages.values())
-                    rows.append(Estimate(p.scene_id, p.im_id, inst.obj_id, float(r.score), r.R, r.t))
+                    score = float(r.score)
+                    if detections is not None:
+                        score = combined_score(detections.score(inst.detection), score)
+                    rows.append(Estimate(p.scene_id, p.im_id, inst.obj_id, score, r.R, r.t))
                     if on_result:
                         on_result(inst, r)
                 if rows and (p.scene_id, p.im_id) in earlier:  # BOP: one time per image, all its rows

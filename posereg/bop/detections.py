@@ -146,3 +146,29 @@ def detection_mask(det: Detection, shape: tuple[int, int], where: str) -> np.nda
         return det.mask()
     except PoseregError as e:
         raise PoseregError(f"{where}: bad RLE ({e})") from None
+
+
+class DetectionIndex:
+    """A detections file indexed by (scene_id, im_id, obj_id): each target's detections at or above
+    ``min_score``, best first, with their index in the file (what export names them by)."""
+
+    def __init__(self, path: str | Path, min_score: float | None = None):
+        import hashlib
+        from collections import defaultdict
+
+        self.path = Path(path)
+        self.detections = read_detections(self.path)
+        self.min_score = min_score
+        self.above = f" at or above score {min_score:g}" if min_score is not None else ""
+        self.digest = hashlib.sha256(self.path.read_bytes()).hexdigest()
+        by: dict[tuple[int, int, int], list[tuple[int, Detection]]] = defaultdict(list)
+        for k, d in enumerate(self.detections):
+            if min_score is None or d.score >= min_score:
+                by[(d.scene_id, d.im_id, d.obj_id)].append((k, d))
+        self._by = {key: sorted(v, key=lambda kd: -kd[1].score) for key, v in by.items()}
+
+    def of(self, scene_id: int, im_id: int, obj_id: int) -> list[tuple[int, Detection]]:
+        return self._by.get((scene_id, im_id, obj_id), [])
+
+    def score(self, k: int) -> float:
+        return self.detections[k].score

@@ -30,6 +30,7 @@ from rich.table import Table
 from posereg.bop import io
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
+from posereg.errors import input_error
 from posereg.fsutil import check_output, check_output_dir
 from posereg.methods.base import RegistrationMethod
 
@@ -104,11 +105,24 @@ def bop_export(
     precision: mo.Precision = "auto",
     threads: mo.Threads = None,
     seed: mo.Seed = 0,
+    cache_dir: mo.CacheDir = None,
+    detections: Path = typer.Option(
+        None,
+        "--detections",
+        help="BOP detections/segmentations JSON (COCO RLE) instead of the GT masks: every detection of a "
+        "target's object is estimated, scored by detection × fit.",
+    ),
+    min_score: float = typer.Option(
+        None, "--min-score", help="With --detections: skip detections scored below this (default: all)."
+    ),
 ) -> None:
     """Estimate every target of a BOP split and write a BOP19 results CSV (with per-image time)."""
+    from posereg import diskcache
     from posereg.bop.dataset import BopDataset
     from posereg.bop.results import method_file_name
     from posereg.pipeline import export_dataset
+
+    diskcache.use(cache_dir)
 
     folder = out.endswith(("/", os.sep)) or Path(out).is_dir()
     (check_output_dir if folder else check_output)(Path(out), "--out")
@@ -117,6 +131,12 @@ def bop_export(
     ds.split_dir(split)  # fail early, with the path, on a wrong split
     if targets is not None:
         io.read_targets(targets)  # fail early on a bad targets file
+    if detections is not None:
+        from posereg.bop.detections import read_detections
+
+        read_detections(detections)  # fail early on a bad detections file
+    elif min_score is not None:
+        raise input_error("--min-score", "applies to --detections")
     options = mo.MethodOptions(
         method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
     )
@@ -151,6 +171,8 @@ def bop_export(
             seed=seed,
             progress=progress,
             provenance=provenance(options, meth),
+            detections=detections,
+            min_score=min_score,
         )
 
     summary = Table(title=f"{meth.name} → {out_csv}", show_header=False)
