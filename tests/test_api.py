@@ -15,3 +15,12 @@ def test_public_names_resolve(name):
 def test_unknown_name_is_an_attribute_error():
     with pytest.raises(AttributeError):
         posereg.no_such_thing  # noqa: B018
+
+
+def test_the_cli_loads_neither_torch_nor_open3d_until_a_command_needs_them():
+    import subprocess
+    import sys
+
+    code = "import sys, posereg.cli; print(sorted(m for m in ('torch', 'open3d', 'trimesh') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -3,19 +3,20 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-from posereg.bop.dataset import BopDataset
 from posereg.bop.results import read_text
 from posereg.cli.app import app, console, err_console
 from posereg.errors import PoseregError
 from posereg.fsutil import check_output_dir
-from posereg.metrics import ALL_METRICS, BOP_METRICS, Scores, evaluate
 from posereg.metrics.bootstrap import DRAWS, Interval, ar_difference, ar_interval
-from posereg.metrics.plots import plot_per_object, plot_recall_curves
-from posereg.metrics.report import object_table, summary_table, write_errors_csv, write_scores_json
+from posereg.metrics.protocol import ALL_METRICS, BOP_METRICS
+
+if TYPE_CHECKING:
+    from posereg.metrics.evaluate import Scores
 
 
 def _parse_metrics(text: str) -> list[str]:
@@ -120,6 +121,11 @@ def evaluate_cmd(
     seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resamples."),
 ) -> int:
     """Score pose estimates with the BOP 2019 protocol (headless VSD) and the paper's extras."""
+    from posereg.bop.dataset import BopDataset
+    from posereg.metrics.evaluate import evaluate
+    from posereg.metrics.plots import plot_per_object, plot_recall_curves
+    from posereg.metrics.report import object_table, summary_table, write_errors_csv, write_scores_json
+
     names = _parse_metrics(metrics)
     if workers < 1:
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")

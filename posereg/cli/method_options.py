@@ -11,8 +11,7 @@ from typing import Annotated
 
 import typer
 
-from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import KEEP
+from posereg.methods.base import KEEP, RegistrationMethod
 
 Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
 Checkpoint = Annotated[

@@ -21,7 +21,6 @@ from posereg.cli import method_options as mo
 from posereg.cli.app import app, console, err_console
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, write_json
-from posereg.geometry.clouds import CloudParams
 
 
 def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = None) -> Camera:
@@ -150,6 +149,7 @@ def register(
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
     from posereg import diskcache
+    from posereg.geometry.clouds import CloudParams
     from posereg.pipeline import combined_score, estimate_pose
 
     diskcache.use(cache_dir)

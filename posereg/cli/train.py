@@ -26,15 +26,17 @@ from rich.progress import (
 from rich.table import Table
 
 from posereg.cli.app import app, console
-from posereg.data.cache import PairCache, load_cache
 from posereg.errors import input_error
 
 if TYPE_CHECKING:
+    from posereg.data.cache import PairCache
     from posereg.data.rendered import OnlineData
 
 
 def _load_data(data: Path, out: Path, split: str | None, n_target: int, seed: int, workers: int) -> PairCache:
     """A cache folder is read; a BOP root (has models/) is prepared into OUT/cache once."""
+    from posereg.data.cache import load_cache
+
     if (data / "meta.json").is_file() or (data / "samples.npz").exists():
         return load_cache(data)
     if not data.is_dir():
@@ -84,6 +86,8 @@ def _online(render: list[Path], procedural: int) -> OnlineData:
 
 def _check_data(check: Path, out: Path, n_target: int, seed: int) -> PairCache:
     """A cache folder as it is; a BOP root's test split (or its first) prepared once into OUT/check."""
+    from posereg.data.cache import load_cache
+
     if (check / "meta.json").is_file():
         return load_cache(check)
     cache_dir = out / "check"

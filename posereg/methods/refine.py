@@ -50,12 +50,11 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
-from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.base import KEEP, RegistrationMethod, RegistrationResult, View
 from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, run_icp, scene_cloud
 from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
-KEEP = 3  # default coarse poses refined on every scene point (the best of them: Open3D ICP)
 COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
 COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
 COARSE_ITERATIONS = 6  # point-to-plane steps per coarse stage (at most)

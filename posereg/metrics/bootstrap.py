@@ -12,13 +12,16 @@ Percentile intervals, as a benchmark table needs, not a hypothesis test.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from posereg.errors import PoseregError
-from posereg.metrics.evaluate import Scores
 from posereg.metrics.protocol import BOP_METRICS
 from posereg.metrics.recall import ImageCounts
+
+if TYPE_CHECKING:
+    from posereg.metrics.evaluate import Scores
 
 DRAWS = 2000  # resamples: the interval's ends move by < 0.005 AR between seeds at this count
 LEVEL = 0.95
