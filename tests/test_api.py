@@ -21,6 +21,7 @@ def test_the_cli_loads_neither_torch_nor_open3d_until_a_command_needs_them():
     import subprocess
     import sys
 
-    code = "import sys, posereg.cli; print(sorted(m for m in ('torch', 'open3d', 'trimesh') if m in sys.modules))"
+    heavy = "('torch', 'open3d', 'trimesh')"
+    code = f"import sys, posereg.cli; print(sorted(m for m in {heavy} if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
