@@ -187,6 +187,20 @@ def test_silhouette_ignores_hidden_parts_and_penalises_what_leaves_the_mask(half
     assert Silhouette(view, 20.0, 100.0).excess(samples, normals, slid[None])[0] < e_slid / 2
 
 
+def test_free_space_charges_a_surface_in_front_of_the_observed_depth_only(half_hidden_bar):
+    model, true, _, view = half_hidden_bar
+    samples, normals = sample_surface(model, 4000, 0)
+    sil = Silhouette(view, 20.0, 5.0)
+    # the bar's top is at 685 mm; brought 30 mm nearer it stands 10 mm past the 20 mm slack: half the charge,
+    # 60 mm nearer the whole charge; pushed 30 mm back it hides behind what the camera saw: no charge
+    moved = [pose(np.eye(3), [0.0, 0.0, 700.0 + dz]) for dz in (0.0, -30.0, -60.0, 30.0)]
+    f_true, f_near, f_nearer, f_back = sil.free_space(samples, normals, np.stack(moved), inset_px=3.0)
+    assert f_true < 0.01 and f_back < 0.01
+    assert 0.35 < f_near < 0.65 and f_nearer > 0.95
+    # only mask pixels inside the inset count: the rim of the mask, where depth and mask disagree, does not
+    assert sil.free_space(samples, normals, moved[2][None], inset_px=1e6)[0] == 0.0
+
+
 def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(half_hidden_bar):
     """Both poses put every target point on the bar (the distance ranking cannot tell them apart); only the
     view shows that the slid one would cover the wall beside the mask."""

@@ -12,7 +12,9 @@
 2. **Rank**: by the mean distance of 256 scene points to the model surface, each truncated at
    ``max_distance_mm``/2, over that cap; when the :class:`~posereg.methods.base.View` is known, plus
    ``SILHOUETTE_WEIGHT`` × how far the model's visible samples fall off the instance mask
-   (:class:`~posereg.methods.verify.Silhouette`). Lower is better; near-duplicate poses (< 5°, < 5 % of
+   (:class:`~posereg.methods.verify.Silhouette`) and ``FREE_SPACE_WEIGHT`` × how far those on the mask stand
+   in front of the observed depth (free space the camera saw through: an upside-down bowl, a mug turned
+   with its handle towards the camera). Lower is better; near-duplicate poses (< 5°, < 5 % of
    the diameter) count once.
 3. **Fine**: the best ``keep`` get the same point-to-plane ICP on all scene points with exact nearest
    samples (a KD-tree built once per object) at ``max_distance_mm``, and, when the view is known, the
@@ -65,6 +67,10 @@ SILHOUETTE_SURFACE = SurfaceParams(n_samples=2000, voxel_rel=1.0 / 200.0)  # wha
 SILHOUETTE_RADIUS_PX = 5.0  # off the mask by this much or more: the full penalty
 SILHOUETTE_WEIGHT = 4.0  # the silhouette term's weight against the truncated mean distance (÷ its cap)
 L1_FLOOR = 2.0  # mm (px for the mask): residuals below it weigh as it in the picks' L1 alignment (1–3 tried)
+FREE_SPACE_WEIGHT = (
+    1.0  # the free-space term's weight (Silhouette.free_space; 1, 2, 4 tried, docs/EXPERIMENTS.md)
+)
+FREE_SPACE_INSET_PX = 3.0  # mask pixels this far inside its border only
 
 
 class Refined(RegistrationMethod):
@@ -172,7 +178,10 @@ class Refined(RegistrationMethod):
 
         def cost(pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
             trunc = surface_fitness(fine, pts, poses, tau)[1] / tau  # (H,) in [0, 1]
-            return trunc + SILHOUETTE_WEIGHT * sil.excess(*samples, poses)
+            cost = trunc + SILHOUETTE_WEIGHT * sil.excess(*samples, poses)
+            if FREE_SPACE_WEIGHT:
+                cost = cost + FREE_SPACE_WEIGHT * sil.free_space(*samples, poses, FREE_SPACE_INSET_PX)
+            return cost
 
         return cost
 

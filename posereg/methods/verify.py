@@ -163,6 +163,38 @@ class Silhouette:
         n = seen.sum(1)  # (H,)
         return np.where(n > 0, (penalty * seen).sum(1) / np.maximum(n, 1), 1.0)
 
+    def free_space(
+        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray, inset_px: float = 0.0
+    ) -> np.ndarray:
+        """Per pose (H, 4, 4): mean over the camera-facing samples (S, 3) with unit normals (S, 3) that land
+        on the mask with a depth reading of how far they stand in front of it, min(max(d − z − τ, 0) / τ, 1),
+        in [0, 1]. A surface in front of what the camera saw occupies space the camera saw through: a bowl
+        placed upside down over the inside of an observed one, a box flipped so its far side bulges forward.
+        Samples off the mask are the silhouette term's (:meth:`excess`); behind the depth, occluded. Only
+        mask pixels at least ``inset_px`` inside its border count (depth and mask disagree at the edge)."""
+        if self.empty:
+            return np.zeros(len(poses))
+        if getattr(self, "_inset", None) is None:
+            import cv2
+
+            self._inset = cv2.distanceTransform((self.off == 0).astype(np.uint8), cv2.DIST_L2, 3)  # (h', w')
+        R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
+        q = samples[None] @ R.transpose(0, 2, 1) + t[:, None]  # (H, S, 3) camera frame
+        facing = np.einsum("hsk,hsk->hs", normals[None] @ R.transpose(0, 2, 1), q) < 0  # (H, S)
+        z = np.maximum(q[..., 2], 1e-6)  # (H, S)
+        u = np.rint(self.K[0, 0] * q[..., 0] / z + self.K[0, 2]).astype(np.int64)  # (H, S) px
+        v = np.rint(self.K[1, 1] * q[..., 1] / z + self.K[1, 2]).astype(np.int64)
+        cu, cv = u - self.u0, v - self.v0
+        ch, cw = self.off.shape
+        inside = (cu >= 0) & (cu < cw) & (cv >= 0) & (cv < ch)
+        cu, cv = np.clip(cu, 0, cw - 1), np.clip(cv, 0, ch - 1)
+        h, w = self.depth.shape
+        d = self.depth[np.clip(cv + self.v0, 0, h - 1), np.clip(cu + self.u0, 0, w - 1)]  # (H, S)
+        on = facing & inside & (self._inset[cv, cu] > inset_px) & (d > 0) & (q[..., 2] > 0)  # (H, S)
+        ahead = np.clip((d - q[..., 2] - self.tau) / self.tau, 0.0, 1.0)  # (H, S)
+        n = on.sum(1)
+        return np.where(n > 0, (ahead * on).sum(1) / np.maximum(n, 1), 0.0)
+
     def nearest_mask_pixel(self, cu: np.ndarray, cv: np.ndarray) -> np.ndarray:
         """Crop pixels (...) → the image coordinates (..., 2) [u, v] of the mask pixel nearest each."""
         if self._nearest is None:
