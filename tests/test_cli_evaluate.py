@@ -240,3 +240,24 @@ def test_a_utf16_results_file_is_one_line_and_exit_2(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert str(p) in err and "UTF-8" in err
+
+
+@needs_lmo
+def test_models_info_override_is_what_the_errors_use(tmp_path):
+    ds = BopDataset(LMO, "lmo")
+    ests = [e for e in _gt(ds) if e.obj_id == 1]  # the ape: no symmetry
+    sym = np.eye(4)
+    sym[:3, :3] = axis_angle([0.0, 0.0, 1.0], np.pi / 2)  # declared a symmetry in the override only
+    for e in ests:  # the estimate is the GT composed with the turn: right only where the turn is a symmetry
+        e.R = e.R @ sym[:3, :3]
+    p = tmp_path / "turn_lmo-test.csv"
+    write_results(p, ests)
+    info = json.loads((LMO / "models" / "models_info.json").read_text())
+    info["1"]["symmetries_discrete"] = [sym.ravel().tolist()]
+    (tmp_path / "sym.json").write_text(json.dumps(info))
+    args = ["evaluate", str(p), "--root", str(LMO), "--metrics", "mssd", "--out"]
+    assert main([*args, str(tmp_path / "a")]) == 0
+    assert main([*args, str(tmp_path / "b"), "--models-info", str(tmp_path / "sym.json")]) == 0
+    a = json.loads((tmp_path / "a" / "scores.json").read_text())["per_object"]["1"]["mssd"]
+    b = json.loads((tmp_path / "b" / "scores.json").read_text())["per_object"]["1"]["mssd"]
+    assert a < 0.5 and b == 1.0

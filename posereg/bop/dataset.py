@@ -55,12 +55,15 @@ def get_preset(name: str) -> DatasetPreset:
 class BopDataset:
     """A BOP dataset root (``ROOT/models``, ``ROOT/SPLIT/SCENE/...``). Lengths in mm."""
 
-    def __init__(self, root: str | Path, name: str | None = None):
+    def __init__(self, root: str | Path, name: str | None = None, models_info: str | Path | None = None):
+        """models_info: another models_info.json to use for every model (e.g. with the symmetries that
+        ``posereg symmetries`` found), instead of the dataset's own (models/ and models_eval/)."""
         self.root = Path(root)
         if not self.root.is_dir():
             raise input_error(self.root, "dataset root not found")
         self.name = name or self.root.name
         self.preset = get_preset(self.name)
+        self.models_info_path = Path(models_info) if models_info is not None else None
 
     # --- models -----------------------------------------------------------------------------
     def models_dir(self, eval: bool = False) -> Path:
@@ -71,7 +74,7 @@ class BopDataset:
 
     @cached_property
     def models_info(self) -> dict[int, dict]:
-        p = self.models_dir() / "models_info.json"
+        p = self.models_info_path or self.models_dir() / "models_info.json"
         if not p.is_file():
             raise input_error(p, "models_info.json not found")
         return io.read_models_info(p)
@@ -83,7 +86,7 @@ class BopDataset:
             raise input_error(self.models_dir() / "models_info.json", f"unknown obj_id {obj_id}")
         d = self.models_dir(eval)
         info = self.models_info
-        if eval and (d / "models_info.json").is_file():
+        if eval and self.models_info_path is None and (d / "models_info.json").is_file():
             info = io.read_models_info(d / "models_info.json")
         return io.read_model(d / f"obj_{obj_id:06d}.ply", obj_id, info.get(obj_id, self.models_info[obj_id]))
 

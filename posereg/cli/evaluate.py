@@ -97,6 +97,12 @@ def evaluate_cmd(
         ..., help="BOP results CSV(s): scene_id,im_id,obj_id,score,R,t,time."
     ),
     root: Path = typer.Option(..., "--root", help="BOP dataset root (holds models/, models_eval/, SPLIT/)."),
+    models_info: Path = typer.Option(
+        None,
+        "--models-info",
+        help="Score with this models_info.json instead of the dataset's (e.g. the symmetries that "
+        "`posereg symmetries` found).",
+    ),
     dataset: str | None = typer.Option(
         None, "--dataset", help="Dataset name (default: the root's folder name)."
     ),
@@ -135,7 +141,7 @@ def evaluate_cmd(
         check_output_dir(out, "--out")
     for path in results:  # every input readable before the first is scored
         read_text(path)
-    ds = BopDataset(root, dataset)
+    ds = BopDataset(root, dataset, models_info)
     all_scores: list[Scores] = []
     for path in results:
         with Progress(

@@ -62,8 +62,8 @@ class _Model:
 class ModelStore:
     """Eval models of one dataset, loaded on first use (one store per process)."""
 
-    def __init__(self, root: str | Path, name: str | None):
-        self.dataset = BopDataset(root, name)
+    def __init__(self, root: str | Path, name: str | None, models_info: str | None = None):
+        self.dataset = BopDataset(root, name, models_info)
         self._models: dict[int, _Model] = {}
 
     def get(self, obj_id: int) -> _Model:
@@ -139,20 +139,23 @@ def image_errors(job: ImageJob, store: ModelStore, metrics: tuple[str, ...], del
 
 
 _STORE: ModelStore | None = None  # the worker process's store
-_LOCAL: dict[tuple[str, str | None], ModelStore] = {}  # in-process stores, kept across evaluate() calls
+_LOCAL: dict[
+    tuple[str, str | None, str | None], ModelStore
+] = {}  # in-process stores, kept across evaluate() calls
 
 
 def local_store(dataset: BopDataset) -> ModelStore:
     """This process's store for ``dataset`` (several results files share the loaded models and renderers)."""
-    key = (str(dataset.root.resolve()), dataset.name)
+    info = None if dataset.models_info_path is None else str(dataset.models_info_path.resolve())
+    key = (str(dataset.root.resolve()), dataset.name, info)
     if key not in _LOCAL:
-        _LOCAL[key] = ModelStore(dataset.root, dataset.name)
+        _LOCAL[key] = ModelStore(dataset.root, dataset.name, info)
     return _LOCAL[key]
 
 
-def _init_worker(root: str, name: str | None) -> None:
+def _init_worker(root: str, name: str | None, models_info: str | None) -> None:
     global _STORE
-    _STORE = ModelStore(root, name)
+    _STORE = ModelStore(root, name, models_info)
 
 
 def _run_job(job: ImageJob, metrics: tuple[str, ...], delta: float) -> list[dict]:
@@ -182,7 +185,14 @@ def run_jobs(
     # spawn: Open3D and torch keep thread pools that a fork would copy in a broken state
     ctx = mp.get_context("spawn")
     with ProcessPoolExecutor(
-        workers, mp_context=ctx, initializer=_init_worker, initargs=(str(dataset.root), dataset.name)
+        workers,
+        mp_context=ctx,
+        initializer=_init_worker,
+        initargs=(
+            str(dataset.root),
+            dataset.name,
+            dataset.models_info_path and str(dataset.models_info_path),
+        ),
     ) as pool:
         futures = {pool.submit(_run_job, job, metrics, delta): k for k, job in enumerate(jobs)}
         for done, fut in enumerate(as_completed(futures), start=1):

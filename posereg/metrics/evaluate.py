@@ -207,7 +207,7 @@ def evaluate(
         raise input_error(tsrc, f"targets name obj_id {unknown[0]}, which is not in models_info")
 
     # the toolkit normalises by the diameters of models_eval/models_info.json
-    eval_info = dataset.models_dir(eval=True) / "models_info.json"
+    eval_info = dataset.models_info_path or dataset.models_dir(eval=True) / "models_info.json"
     diameters = (
         {o: v["diameter"] for o, v in io.read_models_info(eval_info).items()} if eval_info.is_file() else {}
     )
