@@ -188,6 +188,36 @@ def make_synth(work: Path, mode: Mode, seed: int) -> Path:
     return out
 
 
+# the cluttered split of issue 22: YCB-V's bowl, mug, boxes, cans and clamps at rest on the table, 30–70 %
+# visible, seen from low down; the test targets are the instances in that visibility range only
+CLUTTER_OBJECTS = (2, 3, 4, 6, 13, 14, 19, 20)
+CLUTTER_VISIBILITY = (0.3, 0.7)
+
+
+def make_clutter(work: Path, mode: Mode, seed: int) -> Path | None:
+    """The cluttered table-top test split (None without the shared YCB-V models)."""
+    from posereg.synth import generate_dataset
+
+    if not YCBV.is_dir():
+        return None
+    out = work / "clutter"
+    if (out / "test_targets_bop19.json").is_file():
+        return out
+    images = 120 if mode.name in ("full", "eval") else 12
+    log(f"generating the cluttered table-top split ({images} images) in {out}")
+    generate_dataset(
+        out,
+        models_dir=YCBV / "models",
+        scenes={"train": 0, "test": 1},
+        images_per_scene={"train": 1, "test": images},
+        seed=seed,
+        table_top=True,
+        visibility=CLUTTER_VISIBILITY,
+        obj_ids=CLUTTER_OBJECTS,
+    )
+    return out
+
+
 def make_cache(work: Path, synth: Path, seed: int) -> Path:
     from posereg.data.cache import save_cache
     from posereg.data.prepare import build_cache
@@ -333,6 +363,16 @@ def test_sets(work: Path, synth: Path, mode: Mode) -> list[TestSet]:
         sets.append(TestSet("YCB-V (real)", ds, "train_real", True, set(used)))
     ds = BopDataset(synth, "synth")
     sets.append(TestSet("Synthetic (held-out test split)", ds, "test", False))
+    clutter = make_clutter(work, mode, 0)
+    if clutter is not None:
+        sets.append(
+            TestSet(
+                "Clutter (synthetic YCB-V, table-top, 30–70 % visible)",
+                BopDataset(clutter, "synth"),
+                "test",
+                False,
+            )
+        )
     return sets
 
 
@@ -817,13 +857,14 @@ def main(argv: list[str] | None = None) -> int:
         tables[ts.name] = rows
     ablation: list[Row] = []
     log("ablations")
-    synthetic = {r.method: r for r in tables.get(sets[-1].name, [])}
+    held_out = next(ts for ts in sets if ts.name.startswith("Synthetic (held-out"))
+    synthetic = {r.method: r for r in tables.get(held_out.name, [])}
     for name in ABLATION_ROWS:
         if name in synthetic:  # the same run's row of the synthetic table
             ablation.append(synthetic[name])
             continue
         if name.removesuffix("+icp") in ckpts:
-            ablation.append(run_method(name, sets[-1], ckpts, work, args.seed))
+            ablation.append(run_method(name, held_out, ckpts, work, args.seed))
     argv = sys.argv[1:] if argv is None else argv
     make = {
         ("--out", "BENCHMARKS.md"): "make bench",

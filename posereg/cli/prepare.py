@@ -23,7 +23,15 @@ from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
 
 DEFAULT_CACHE_DIR = Path("work") / "cache"
-_GENERATOR_ONLY = ("--models", "--scenes", "--images-per-scene", "--overwrite")
+_GENERATOR_ONLY = (
+    "--models",
+    "--scenes",
+    "--images-per-scene",
+    "--overwrite",
+    "--table-top",
+    "--visibility",
+    "--objects",
+)
 _CACHE_ONLY = ("--split", "--workers", "--n-source", "--n-target", "--voxel", "--max-images")
 
 
@@ -49,6 +57,25 @@ def _listing(options: list[str], plural: str = "need", singular: str = "needs") 
     return f"{', '.join(options)} {plural if len(options) > 1 else singular}"
 
 
+def _scene_options(visibility: str | None, objects: str | None, models: Path | None) -> dict:
+    """--visibility LO,HI and --objects 1,2,… as generate_dataset's arguments."""
+    out: dict = {}
+    if visibility is not None:
+        try:
+            lo, hi = (float(v) for v in visibility.split(","))
+        except ValueError:
+            raise PoseregError(f"--visibility must be LO,HI (two numbers), got {visibility!r}") from None
+        out["visibility"] = (lo, hi)
+    if objects is not None:
+        if models is None:
+            raise PoseregError("--objects picks models of --models; give --models too")
+        try:
+            out["obj_ids"] = [int(v) for v in objects.split(",") if v.strip()]
+        except ValueError:
+            raise PoseregError(f"--objects must be comma-separated obj_ids, got {objects!r}") from None
+    return out
+
+
 def _generate(
     out: Path,
     models: Path | None,
@@ -56,6 +83,7 @@ def _generate(
     images_per_scene: int | None,
     seed: int,
     overwrite: bool,
+    scene_opts: dict | None = None,
 ) -> None:
     try:
         from posereg.synth import generate_dataset
@@ -70,7 +98,13 @@ def _generate(
     with _progress() as bar:
         task = bar.add_task("rendering images", total=None)
         summary = generate_dataset(
-            out, models_dir=models, seed=seed, progress=_callback(bar, task), overwrite=overwrite, **kwargs
+            out,
+            models_dir=models,
+            seed=seed,
+            progress=_callback(bar, task),
+            overwrite=overwrite,
+            **kwargs,
+            **(scene_opts or {}),
         )
     table = Table(title=f"synthetic dataset {out}")
     table.add_column("item")
@@ -135,6 +169,17 @@ def prepare(
     scenes: int | None = typer.Option(None, "--scenes", help="synth: scenes per split"),
     images_per_scene: int | None = typer.Option(None, "--images-per-scene", help="synth: images per scene"),
     overwrite: bool = typer.Option(False, "--overwrite", help="synth: replace an existing dataset at --out"),
+    table_top: bool = typer.Option(
+        False, "--table-top", help="synth: objects rest on their stable poses (as in real scenes)"
+    ),
+    visibility: str | None = typer.Option(
+        None,
+        "--visibility",
+        help="synth: LO,HI — test targets only the instances this visible (e.g. 0.3,0.7)",
+    ),
+    objects: str | None = typer.Option(
+        None, "--objects", help="synth with --models: only these obj_ids (1,2,…)"
+    ),
 ) -> None:
     """Build the (source, target, GT pose) sample cache of one split; or make the synthetic dataset."""
     from posereg.bop.dataset import PRESETS
@@ -153,11 +198,12 @@ def prepare(
                 "prepare synth needs --out DIR (to write the dataset) or --root (to build a cache)"
             )
         check_output_dir(out, "--out")
-        _generate(out, models, scenes, images_per_scene, seed, overwrite)
+        scene_opts = {"table_top": table_top, **_scene_options(visibility, objects, models)}
+        _generate(out, models, scenes, images_per_scene, seed, overwrite, scene_opts)
         return
     if root is None:
         root = default_root(dataset)
-    synth_opts = (models, scenes, images_per_scene, overwrite or None)
+    synth_opts = (models, scenes, images_per_scene, overwrite or None, table_top or None, visibility, objects)
     given = [n for n, v in zip(_GENERATOR_ONLY, synth_opts, strict=True) if v is not None]
     if given:
         only = _listing(given, "only apply", "only applies")

@@ -139,10 +139,84 @@ def _distractor(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, float
     return np.asarray(m.vertices), np.asarray(m.faces), float(r), float(h)
 
 
-def sample_scene(models: Sequence[Model], rng: np.random.Generator, all_models: bool = False):
+def stable_rotations(model: Model, n: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """The model's resting orientations on a plane: rotations (P, 3, 3) that put a facet of its convex hull
+    (Open3D) face down, for the ``n`` largest facets whose polygon holds the surface centroid's projection
+    (quasi-static stability), with probabilities (P,) in proportion to facet area."""
+    from posereg._open3d import o3d
+
+    mesh = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(model.vertices, np.float64)),
+        o3d.utility.Vector3iVector(np.asarray(model.faces, np.int32)),
+    )
+    hull, _ = mesh.compute_convex_hull()
+    hull.compute_triangle_normals()
+    V, F = np.asarray(hull.vertices), np.asarray(hull.triangles)  # (V, 3), (F, 3)
+    normals = np.asarray(hull.triangle_normals)  # (F, 3) outward
+    tri = V[F]  # (F, 3, 3)
+    areas = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1)  # (F,)
+    com = np.asarray(model.vertices, np.float64).mean(0)
+    facets: list[tuple[np.ndarray, float, np.ndarray]] = []  # (normal, area, vertex indices)
+    for f in np.argsort(-areas):
+        for k, (nrm, area, idx) in enumerate(facets):
+            if float(normals[f] @ nrm) > np.cos(np.radians(2.0)):
+                facets[k] = (nrm, area + float(areas[f]), np.union1d(idx, F[f]))
+                break
+        else:
+            facets.append((normals[f], float(areas[f]), F[f].copy()))
+    out, weights = [], []
+    for nrm, area, idx in sorted(facets, key=lambda x: -x[1]):
+        R = _turn_onto(nrm, np.array([0.0, 0.0, -1.0]))  # the facet faces down
+        pts = (V[idx] - com) @ R.T  # (k, 3): the facet at z = const below the centroid
+        if _inside_convex(pts[:, :2], np.zeros(2)):
+            out.append(R)
+            weights.append(area)
+        if len(out) == n:
+            break
+    if not out:
+        return np.eye(3)[None], np.ones(1)
+    w = np.asarray(weights)
+    return np.stack(out), w / w.sum()
+
+
+def _turn_onto(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The smallest rotation taking unit vector a onto unit vector b."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    s, c = np.linalg.norm(axis), float(a @ b)
+    if s < 1e-9:
+        if c > 0:
+            return np.eye(3)
+        perp = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
+        return axis_angle(perp / np.linalg.norm(perp), np.pi)
+    return axis_angle(axis / s, float(np.arctan2(s, c)))
+
+
+def _inside_convex(pts: np.ndarray, p: np.ndarray) -> bool:
+    """Whether 2-D point p lies inside the convex hull of pts (k, 2) (angular sort, then edge signs)."""
+    c = pts.mean(0)
+    order = np.argsort(np.arctan2(pts[:, 1] - c[1], pts[:, 0] - c[0]))
+    q = pts[order]
+    e = np.roll(q, -1, axis=0) - q  # (k, 2) edges, counter-clockwise
+    r = p - q
+    return bool(np.all(e[:, 0] * r[:, 1] - e[:, 1] * r[:, 0] >= -1e-6))
+
+
+def sample_scene(
+    models: Sequence[Model],
+    rng: np.random.Generator,
+    all_models: bool = False,
+    stable: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    occluders: tuple[int, int] = (1, 3),
+    elevation_deg: tuple[float, float] = (30.0, 80.0),
+):
     """One tabletop: (object indices, objects, distractors, plane, camera R_w2c, t_w2c).
 
-    all_models: place every model, in the given order (online training pairs), instead of 3–5 at random."""
+    all_models: place every model, in the given order (online training pairs), instead of 3–5 at random.
+    stable: model index → (rotations, probabilities) of its resting poses (:func:`stable_rotations`): each
+    object then rests on one of them, turned about the vertical at random, as objects lie in real scenes,
+    instead of a uniformly random rotation. occluders: (min, max) distractors standing in front of objects;
+    elevation_deg: the camera's elevation range above the table."""
     if all_models:
         chosen = list(range(len(models)))
     else:
@@ -153,7 +227,11 @@ def sample_scene(models: Sequence[Model], rng: np.random.Generator, all_models: 
 
     rots, lifts, radii = [], [], []
     for i in chosen:
-        R = random_rotation(rng)
+        if stable is not None:
+            Rs, probs = stable[i]
+            R = axis_angle([0.0, 0.0, 1.0], rng.uniform(0.0, 2 * np.pi)) @ Rs[rng.choice(len(Rs), p=probs)]
+        else:
+            R = random_rotation(rng)
         V = models[i].vertices @ R.T  # (V, 3) rotated, model origin at 0
         rots.append(R)
         lifts.append(-V[:, 2].min() + rng.uniform(0.0, 5.0))  # lowest point 0–5 mm above the plane
@@ -174,12 +252,12 @@ def sample_scene(models: Sequence[Model], rng: np.random.Generator, all_models: 
     ]
 
     middle = np.append(np.mean(xy, axis=0), 40.0)
-    az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(30.0, 80.0))
+    az, el = rng.uniform(0, 2 * np.pi), np.radians(rng.uniform(*elevation_deg))
     center = middle + dist * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
     R_w2c, t_w2c = _look_at(center, middle, np.radians(rng.uniform(-15.0, 15.0)))
 
     distractors = []
-    for _ in range(int(rng.integers(1, 4))):  # stand between a random object and the camera
+    for _ in range(int(rng.integers(occluders[0], occluders[1] + 1))):  # between an object and the camera
         V, F, rd, _h = _distractor(rng)
         j = int(rng.integers(len(objects)))
         to_cam = center[:2] - xy[j]
@@ -268,10 +346,15 @@ def _render_image(
     renderer: DepthRenderer,
     noise: SensorNoise | None,
     rng: np.random.Generator,
+    stable: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
+    occluders: tuple[int, int] = (1, 3),
 ) -> tuple[list[dict], list[dict], dict]:
     """Render, add noise, write depth/rgb/masks of one image; returns its scene_gt, scene_gt_info, camera."""
     K = renderer.K
-    chosen, objects, distractors, plane, R_w2c, t_w2c = sample_scene(models, rng)
+    low = occluders != (1, 3)  # a cluttered split is seen from lower down, as a robot's camera sees a shelf
+    chosen, objects, distractors, plane, R_w2c, t_w2c = sample_scene(
+        models, rng, stable=stable, occluders=occluders, elevation_deg=(15.0, 40.0) if low else (30.0, 80.0)
+    )
     placed = objects + distractors + [plane]
     meshes = [(p.vertices, p.faces) for p in placed]
     poses = [(R_w2c @ p.R, R_w2c @ p.t + t_w2c) for p in placed]  # model→camera
@@ -364,6 +447,9 @@ def generate_dataset(
     n_objects: int = 5,
     noise: SensorNoise | None = SensorNoise(),
     overwrite: bool = False,
+    table_top: bool = False,
+    visibility: tuple[float, float] | None = None,
+    obj_ids: Sequence[int] | None = None,
 ) -> dict:
     """Write a synthetic BOP dataset to ``out`` and return a summary.
 
@@ -371,6 +457,9 @@ def generate_dataset(
     models_info.json, symmetries included, is copied; a sibling ``models_eval/`` too when present).
     ``scenes`` / ``images_per_scene``: one number for every split, or ``{split: n}``. ``noise=None``
     writes perfect depth and exact masks. ``progress(done, total)`` is called after every image.
+    ``table_top``: objects rest on their stable poses (:func:`stable_rotations`) instead of random rotations;
+    ``visibility`` (lo, hi): the test targets are the instances with lo ≤ visib_fract ≤ hi only (default:
+    BOP's ≥ 0.1); ``obj_ids``: use only these models of ``models_dir``.
     The dataset is built in a hidden sibling folder and moved into place when complete; an existing,
     non-empty ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects", "splits": {split:
     {"scenes", "images", "instances"}}, "targets", "seconds"}``.
@@ -394,11 +483,21 @@ def generate_dataset(
     if models_dir is not None:
         models_dir = Path(models_dir)
         models = load_models(models_dir)
+        if obj_ids is not None:
+            missing = sorted(set(obj_ids) - {m.obj_id for m in models})
+            if missing:
+                raise input_error(models_dir, f"has no models for obj_id {missing}")
+            models = [m for m in models if m.obj_id in set(obj_ids)]
     else:
         if n_objects < 1:
             raise PoseregError(f"n_objects must be at least 1, got {n_objects}")
         models = make_models(n_objects, np.random.default_rng([seed, 0x0B]))
     colours = np.random.default_rng([seed, 0xC0]).uniform(0.35, 1.0, size=(len(models), 3))  # (O, 3) albedo
+    stable = {i: stable_rotations(m) for i, m in enumerate(models)} if table_top else None
+    lo, hi = visibility if visibility is not None else (0.1, 1.0)
+    occluders = (2, 5) if visibility is not None else (1, 3)  # a visibility range asks for clutter
+    if not 0.0 <= lo < hi <= 1.0:
+        raise PoseregError(f"visibility range must satisfy 0 <= lo < hi <= 1, got {lo}, {hi}")
 
     out.parent.mkdir(parents=True, exist_ok=True)
     stage = out.parent / f".{out.name}.partial-{os.getpid()}"
@@ -432,14 +531,16 @@ def generate_dataset(
                 scene_gt, scene_info, scene_cam = {}, {}, {}
                 for im_id in range(n_images):
                     rng = np.random.default_rng([seed, tag, scene_id, im_id])
-                    gts, infos, cam = _render_image(scene_dir, im_id, models, colours, renderer, noise, rng)
+                    gts, infos, cam = _render_image(
+                        scene_dir, im_id, models, colours, renderer, noise, rng, stable, occluders
+                    )
                     scene_gt[str(im_id)], scene_info[str(im_id)], scene_cam[str(im_id)] = gts, infos, cam
                     n_inst += len(gts)
                     if split == "test":
                         targets += [
                             {"im_id": im_id, "inst_count": 1, "obj_id": g["obj_id"], "scene_id": scene_id}
                             for g, info in zip(gts, infos, strict=True)
-                            if info["visib_fract"] >= 0.1
+                            if lo <= info["visib_fract"] <= hi
                         ]
                     done += 1
                     if progress is not None:
