@@ -275,3 +275,36 @@ def test_models_folder_without_models_info_gets_computed_diameters(tmp_path):
     for obj_id in ours:
         assert ours[obj_id]["diameter"] == pytest.approx(theirs[obj_id]["diameter"], rel=2e-3)
         assert ours[obj_id]["size_x"] == pytest.approx(theirs[obj_id]["size_x"], abs=0.01)
+
+
+def test_table_top_objects_rest_on_a_face_and_targets_keep_the_visibility_range(tmp_path):
+    import trimesh
+
+    models = tmp_path / "models"
+    models.mkdir()
+    for i, ext in enumerate([(40.0, 80.0, 160.0), (60.0, 90.0, 120.0), (50.0, 50.0, 140.0)], start=1):
+        box = trimesh.creation.box(extents=ext)
+        bio.write_model_ply(models / f"obj_{i:06d}.ply", np.asarray(box.vertices), np.asarray(box.faces))
+    out = tmp_path / "tt"
+    generate_dataset(
+        out,
+        models,
+        scenes={"train": 0, "test": 1},
+        images_per_scene={"train": 1, "test": 6},
+        seed=2,
+        table_top=True,
+        visibility=(0.3, 0.7),
+        obj_ids=[1, 2, 3],
+        noise=None,
+    )
+    ds = BopDataset(out, "synth")
+    raw = bio.load_json(out / "test" / "000000" / "scene_camera.json")
+    for _sid, im_id, _g, gt, _info, _camera in _instances(ds, "test"):
+        R_w2c = np.reshape(raw[str(im_id)]["cam_R_w2c"], (3, 3))
+        t_w2c = np.asarray(raw[str(im_id)]["cam_t_w2c"])
+        Vw = (ds.model(gt.obj_id).vertices @ gt.R.T + gt.t - t_w2c) @ R_w2c  # world frame, z up
+        low = Vw[:, 2] - Vw[:, 2].min()
+        assert (low < 0.5).sum() >= 4  # a whole face on the table, not a corner or an edge
+    visib = {(sid, im, gt.obj_id): info.visib_fract for sid, im, _, gt, info, _ in _instances(ds, "test")}
+    targets = ds.targets("test")
+    assert targets and all(0.3 <= visib[(t.scene_id, t.im_id, t.obj_id)] <= 0.7 for t in targets)
