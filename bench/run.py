@@ -642,6 +642,7 @@ EXTRA_SECTIONS = (
         "bench/bench_metrics.py",
         ["--workers", "1", "--repeat", "2"],
     ),
+    ("One-shot `register`: cold and warm, against `bop-export` per instance", "bench/bench_register.py", []),
 )
 
 
