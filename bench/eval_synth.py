@@ -6,7 +6,7 @@ For each checkpoint, per test instance:
 - ``net@1``: one pass, no rotation hypotheses;
 - ``net@24``: the 24 cube-group hypotheses in one batch, the highest-fitness one kept (LearnedMethod)
 - ``net@24+icp``: that pose refined by Open3D point-to-point ICP, 20 mm (posereg.methods.refine.Refined);
-- ``net@24→icp``: ICP from each of the 24 network poses, the best ICP fitness kept (DESIGN.md §5 lever);
+- ``net@24→icp``: ICP from each of the 24 network poses, the best ICP fitness kept (docs/DESIGN.md §5 lever);
 - ``net@24→c2f``: the same, with the baseline's coarse-to-fine ICP (0.25/0.1/0.05 × diameter);
 and, once, the network-free baseline ``icp@24``: coarse-to-fine ICP from the 24 cube rotations at the target
 centroid, best fitness kept. Reports the fraction with rotation error < 10° (and 5°, 20°), and the mean

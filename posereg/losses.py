@@ -1,4 +1,4 @@
-"""Training losses (DESIGN.md §3): NLL on the Sinkhorn assignment map (the paper's) and DCP's SVD loss
+"""Training losses (docs/DESIGN.md §3): NLL on the Sinkhorn assignment map (the paper's) and DCP's SVD loss
 (ablation: it regresses the pose through a differentiable Kabsch on soft correspondences)."""
 
 from __future__ import annotations

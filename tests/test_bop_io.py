@@ -212,7 +212,7 @@ def test_model_ply_round_trip_in_mm(tmp_path):
     assert (m.obj_id, m.diameter, m.path) == (1, 118.3, p)
     np.testing.assert_allclose(m.vertices, box.vertices, atol=1e-5)
     np.testing.assert_array_equal(m.faces, box.faces)
-    assert m.size == pytest.approx(50.0)  # max |vertex|: the outlier cut of DESIGN.md §2
+    assert m.size == pytest.approx(50.0)  # max |vertex|: the outlier cut of docs/DESIGN.md §2
     auto = io.read_model(p, 1)  # without models_info: diameter from the vertices
     assert auto.diameter == pytest.approx(np.linalg.norm([100, 60, 20]), rel=1e-6)
 

@@ -1,4 +1,4 @@
-"""Source and target clouds (posereg.geometry.clouds), DESIGN.md §2."""
+"""Source and target clouds (posereg.geometry.clouds), docs/DESIGN.md §2."""
 
 from __future__ import annotations
 

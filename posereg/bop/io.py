@@ -1,4 +1,4 @@
-"""Readers and writers of the BOP files (DESIGN.md §6).
+"""Readers and writers of the BOP files (docs/DESIGN.md §6).
 
 Each reader validates what it reads and raises :class:`~posereg.errors.PoseregError`
 naming the file and the problem, so the CLI can report bad input on one line.

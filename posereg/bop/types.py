@@ -1,4 +1,4 @@
-"""Plain records for the BOP format (DESIGN.md §6). Lengths in mm."""
+"""Plain records for the BOP format (docs/DESIGN.md §6). Lengths in mm."""
 
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ class ObjectModel:
 
     @property
     def size(self) -> float:
-        """Object size used by the target-cloud outlier cut: max |vertex| (DESIGN.md §2)."""
+        """Object size used by the target-cloud outlier cut: max |vertex| (docs/DESIGN.md §2)."""
         return float(np.abs(self.vertices).max())
 
     def trimesh(self):

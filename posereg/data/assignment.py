@@ -1,8 +1,8 @@
-"""Ground-truth assignment for the NLL loss (DESIGN.md §3): after moving the source by the GT pose, a source
-and a target point are matched when they are mutual nearest neighbours closer than a threshold; every other
-point goes to its bin. The threshold must exceed the point spacing (the prototype collapsed to all-bins at
-0.75·diameter/60; diameter/15 labelled ≈ 38 % of the target points), so it is given relative to the
-object diameter by the training preset.
+"""Ground-truth assignment for the NLL loss (docs/DESIGN.md §3): after moving the source by the GT pose, a
+source and a target point are matched when they are mutual nearest neighbours closer than a threshold; every
+other point goes to its bin. The threshold must exceed the point spacing (the prototype collapsed to all-bins
+at 0.75·diameter/60; diameter/15 labelled ≈ 38 % of the target points), so it is given relative to the object
+diameter by the training preset.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Training augmentation (DESIGN.md §2) and the limited-range variant used by the CPU curriculum.
+"""Training augmentation (docs/DESIGN.md §2) and the limited-range variant used by the CPU curriculum.
 
 Both rotate the source about the model origin and the target about its centroid, and update the GT pose
 so that target ≈ R' source + t' still holds:  source' = A x,  target' = B (y − c) + c  ⇒

@@ -2,7 +2,7 @@
 
 One *instance* is one GT entry of one image (its ``mask_visib`` PNG). Test splits use the targets of
 ``test_targets_bop19.json`` when there is one (only the listed objects, all their GT instances in the listed
-images); other splits use every GT instance, minus the DESIGN.md §5 skip rules when ``train_filter`` is
+images); other splits use every GT instance, minus the docs/DESIGN.md §5 skip rules when ``train_filter`` is
 on (``px_count_valid < 2000`` or ``visib_fract < 0.5``). An instance that cannot be used (unknown obj_id,
 missing or unreadable mask, empty mask, too few valid depth points, unreadable depth) becomes a
 :class:`SkippedInstance` with its reason: nothing is dropped silently and one bad file never stops the run.
@@ -43,7 +43,7 @@ __all__ = [
     "save_report",
 ]
 
-# DESIGN.md §5: training samples below these are skipped.
+# docs/DESIGN.md §5: training samples below these are skipped.
 MIN_PX_COUNT_VALID = 2000
 MIN_VISIB_FRACT = 0.5
 
@@ -114,7 +114,7 @@ class _Instance:
     gt_index: int
     obj_id: int
     mask_path: Path
-    object_size: float  # mm, the outlier cut of DESIGN.md §2
+    object_size: float  # mm, the outlier cut of docs/DESIGN.md §2
 
 
 @dataclass(frozen=True)
@@ -357,9 +357,9 @@ def build_cache(
 
     ``targets_only`` (default: ``split`` is the preset's test split) restricts the instances to the objects
     of ``test_targets_bop19.json`` when the file exists. ``train_filter`` (default: not the test split)
-    applies the DESIGN.md §5 skip rules. The mask is eroded when ``params.erode_mask`` or the preset says so
-    (LM, LM-O). ``max_images`` takes that many images evenly spread over the split (e.g. a CPU-sized slice
-    of LM's 50 000 PBR renders). ``progress(done, total)`` is called after each image. Bad dataset-level
+    applies the docs/DESIGN.md §5 skip rules. The mask is eroded when ``params.erode_mask`` or the preset
+    says so (LM, LM-O). ``max_images`` takes that many images evenly spread over the split (e.g. a CPU-sized
+    slice of LM's 50 000 PBR renders). ``progress(done, total)`` is called after each image. Bad dataset-level
     input (missing split, malformed JSON, a model that is no mesh) raises :class:`PoseregError`; bad
     instances are skipped and reported.
     """

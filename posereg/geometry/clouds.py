@@ -1,4 +1,4 @@
-"""Source and target point clouds exactly as DESIGN.md §2 (official-code defaults). Lengths in mm."""
+"""Source and target point clouds exactly as docs/DESIGN.md §2 (official-code defaults). Lengths in mm."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""ICP refinement that composes with any registration method (DESIGN.md §4).
+"""ICP refinement that composes with any registration method (docs/DESIGN.md §4).
 
 ``Refined(method)`` runs the method, then verifies and refines its poses against the model:
 

@@ -17,7 +17,7 @@ MATCHERS = ("sinkhorn", "softmax")
 
 @dataclass(frozen=True)
 class ModelConfig:
-    """Network hyper-parameters. Defaults are the paper's DCP-MN (DESIGN.md §3)."""
+    """Network hyper-parameters. Defaults are the paper's DCP-MN (docs/DESIGN.md §3)."""
 
     model: str = "dcp-mn"  # network type: "dcp-mn" | "idam-mn" | "idam-fpfh" (IDAM: posereg.models.idam)
     n_source: int = 1024  # M, source points the network is trained with

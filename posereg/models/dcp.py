@@ -61,7 +61,7 @@ def pose_from_matches(
 
 
 class DCPNet(nn.Module):
-    """DCP with Match Normalization and an optimal-transport matcher (paper §3, DESIGN.md §3)."""
+    """DCP with Match Normalization and an optimal-transport matcher (paper §3, docs/DESIGN.md §3)."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()

@@ -1,4 +1,4 @@
-"""DGCNN feature extractor (Wang et al. 2019) with Match Normalization, as in DCP-MN (DESIGN.md §3).
+"""DGCNN feature extractor (Wang et al. 2019) with Match Normalization, as in DCP-MN (docs/DESIGN.md §3).
 
 Edge features [x_j − x_i, x_i] over the k nearest neighbours (computed once, on the input coordinates),
 1×1 convs of growing width with a max over the neighbours after each, the per-layer outputs concatenated

@@ -5,7 +5,7 @@ first layers comes mostly from translation and scale. MN centres each cloud's fe
 per-channel mean and divides both by β = max |centred source feature| (one scalar per sample), so a target
 that is a scaled/shifted copy of its source gets exactly the source's normalised features. No parameters.
 
-β is taken on the *centred* source (DESIGN.md writes max |o_x|): centring first makes the shared scale
+β is taken on the *centred* source (docs/DESIGN.md writes max |o_x|): centring first makes the shared scale
 invariant to where the source sits, so the whole operation is translation- and scale-equivariant.
 """
 

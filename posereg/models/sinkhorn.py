@@ -1,5 +1,5 @@
 """Matching layers on a score map: log-domain Sinkhorn with outlier bins (SuperGlue marginals) and, for the
-ablation, a column softmax (DESIGN.md §3). Both return a log assignment map of shape (B, M+1, N+1).
+ablation, a column softmax (docs/DESIGN.md §3). Both return a log assignment map of shape (B, M+1, N+1).
 """
 
 from __future__ import annotations
@@ -57,7 +57,7 @@ def _potentials_no_grad(
     The same fixed-point sequence, in the exp domain with log-domain absorption (Schmitzer 2019): the
     kernel K = exp(Z + u + v) is built once and each iteration is two matrix-vector products (a = μ / K b,
     b = ν / Kᵀa) instead of two ``logsumexp`` passes over the map (~6× faster at paper size). exp(Z) alone
-    would underflow (what made an exp-domain trainer go NaN, DESIGN.md §3), so the potentials stay in
+    would underflow (what made an exp-domain trainer go NaN, docs/DESIGN.md §3), so the potentials stay in
     the log domain: whenever a scaling vector leaves [e^-30, e^30] (or hits 0 or ∞), that half-step is
     redone exactly by ``logsumexp``, absorbed into u or v, and K rebuilt. Terms lost to float32 underflow
     are then ≥ 20 orders of magnitude below their sums. A chunk that keeps needing absorptions (the huge,

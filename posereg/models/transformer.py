@@ -1,5 +1,5 @@
 """DCP's attention module (Wang & Solomon 2019): one encoder + one decoder layer that lets each cloud's
-features see the other cloud, f_x = θ_x + φ(θ_x, θ_y), f_y = θ_y + φ(θ_y, θ_x) (DESIGN.md §3).
+features see the other cloud, f_x = θ_x + φ(θ_x, θ_y), f_y = θ_y + φ(θ_y, θ_x) (docs/DESIGN.md §3).
 
 φ(a, b): encode b (self-attention + feed-forward), then decode a against it (self-attention, cross-attention
 to the encoded b, feed-forward); pre-LayerNorm residual blocks, as DCP.
