@@ -15,9 +15,9 @@ curriculum from 30° to 70° over the first 900 steps instead of the full range 
 that budget: docs/DESIGN.md §5), and the balanced NLL (matched pairs and bins weighted ½ each,
 ``nll_balance``; the plain mean is ~75 % bin terms and taught the network to send everything to the bins).
 70° exceeds the 62.8° covering radius of the 24-element cube group, so inference over the cube-group
-hypotheses (``posereg.methods.learned``) reaches every rotation. ``tiny`` exists for the tests. All presets label GT
-matches within diameter/15 (docs/DESIGN.md §3; ≈ 40 % of the target points are labelled, the mutual-NN
-check being the binding limit).
+hypotheses (``posereg.methods.learned``) reaches every rotation. ``tiny`` exists for the tests. All presets
+label GT matches within diameter/15 (docs/DESIGN.md §3; ≈ 40 % of the target points are labelled, the
+mutual-NN check being the binding limit).
 
 Throughput measured on this machine (2 cores, forward + backward + Adam, data loading and validation
 included): tiny ≈ 166 samples per CPU-second; cpu ≈ 37–40 samples/s with 2 threads (26 with one), i.e. 24–26
