@@ -7,7 +7,7 @@ import pytest
 
 from posereg import diskcache
 from posereg.bop.types import ObjectModel
-from posereg.methods import icp
+from posereg.geometry import surface
 from posereg.synth.objects import make_object
 
 
@@ -20,30 +20,30 @@ def model() -> ObjectModel:
 
 def test_second_cache_loads_the_first_ones_surface_and_grid(model, tmp_path, monkeypatch):
     monkeypatch.setenv(diskcache.ENV, str(tmp_path))
-    first = icp.SurfaceCache()
+    first = surface.SurfaceCache()
     pts, grid = np.asarray(first.get(model).points), first.grid(model, 30.0)
     assert len(list(tmp_path.glob("surface-*.npz"))) == 1 and len(list(tmp_path.glob("grid-*.npz"))) == 1
 
     def fail(*a, **k):
         raise AssertionError("rebuilt although cached")
 
-    monkeypatch.setattr(icp, "surface_cloud", fail)
-    monkeypatch.setattr(icp.SurfaceDistance, "nearest", fail)
-    second = icp.SurfaceCache()
+    monkeypatch.setattr(surface, "surface_cloud", fail)
+    monkeypatch.setattr(surface.SurfaceDistance, "nearest", fail)
+    second = surface.SurfaceCache()
     np.testing.assert_array_equal(np.asarray(second.get(model).points), pts)
     np.testing.assert_array_equal(second.grid(model, 30.0).table, grid.table)
 
 
 def test_the_key_is_the_mesh_content_and_bad_entries_are_rebuilt(model, tmp_path, monkeypatch):
     monkeypatch.setenv(diskcache.ENV, str(tmp_path))
-    icp.SurfaceCache().get(model)
+    surface.SurfaceCache().get(model)
     moved = ObjectModel(obj_id=0, vertices=model.vertices + 1.0, faces=model.faces, diameter=150.0)
-    icp.SurfaceCache().get(moved)  # same obj_id, other mesh: its own entry
+    surface.SurfaceCache().get(moved)  # same obj_id, other mesh: its own entry
     entries = sorted(tmp_path.glob("surface-*.npz"))
     assert len(entries) == 2
     for e in entries:
         e.write_bytes(b"not an npz")
-    again = np.asarray(icp.SurfaceCache().get(model).points)
-    np.testing.assert_allclose(again.mean(0), np.asarray(icp.SurfaceCache().get(model).points).mean(0))
+    again = np.asarray(surface.SurfaceCache().get(model).points)
+    np.testing.assert_allclose(again.mean(0), np.asarray(surface.SurfaceCache().get(model).points).mean(0))
     monkeypatch.setenv(diskcache.ENV, "off")
     assert diskcache.cache_folder() is None and diskcache.load("surface", "x", ()) is None

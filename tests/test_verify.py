@@ -9,9 +9,9 @@ import trimesh
 from posereg.bop.types import ObjectModel
 from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
+from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceGrid, sample_surface, surface_cloud
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceGrid, sample_surface, surface_cloud
 from posereg.methods.refine import Refined
 from posereg.methods.verify import (
     MaskPull,

@@ -17,7 +17,7 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
-from posereg.methods.icp import model_key, scene_cloud, surface_cloud
+from posereg.geometry.surface import model_key, scene_cloud, surface_cloud
 
 
 @dataclass(frozen=True)

@@ -47,9 +47,9 @@ from posereg.methods.base import (
     hypothesis_rotations,
     hypothesis_starts,
 )
+from posereg.models.device import resolve_device
 from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.training.checkpoint import load_checkpoint
-from posereg.training.trainer import resolve_device
 from posereg.units import M_PER_MM, MM_PER_M
 
 

@@ -14,9 +14,9 @@ import numpy as np
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
+from posereg.geometry.surface import invert, model_key, surface_cloud
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.fpfh import FPFHParams, scene_features
-from posereg.methods.icp import invert, model_key, surface_cloud
 
 PPF_MISSING = "ppf needs opencv-contrib-python-headless: pip install 'posereg[ppf]'"
 

@@ -13,9 +13,9 @@ import numpy as np
 
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
+from posereg.geometry.surface import invert
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.fpfh import Featured, FPFHParams, ModelFeatureCache, scene_features
-from posereg.methods.icp import invert
 
 _REG = o3d.pipelines.registration
 

@@ -7,7 +7,7 @@
    the hypotheses themselves, PPF its pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others
    one pose), near-duplicates (< 5°, < 5 % of the diameter from a better-ranked one) dropped, get
    point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
-   a voxel grid, :class:`~posereg.methods.icp.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
+   a voxel grid, :class:`~posereg.geometry.surface.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
    each).
 2. **Rank**: by the mean distance of 256 scene points to the model surface, each truncated at
    ``max_distance_mm``/2, over that cap; when the :class:`~posereg.methods.base.View` is known, plus
@@ -52,8 +52,9 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
+from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceParams, scene_cloud
 from posereg.methods.base import KEEP, RegistrationMethod, RegistrationResult, View
-from posereg.methods.icp import SurfaceCache, SurfaceDistance, SurfaceParams, run_icp, scene_cloud
+from posereg.methods.icp import run_icp
 from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")

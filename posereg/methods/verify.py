@@ -5,7 +5,7 @@ lies within ICP's reach. Running Open3D ICP from all of them is slow because eve
 call rebuilds a KD-tree of the model surface (≈ 4 ms for 15k points, more than its iterations cost).
 Here all H starts are aligned together: one nearest-surface lookup of H·P points per iteration and a
 batched point-to-plane Gauss-Newton step. The lookup is either a voxel table built once per object
-(:class:`~posereg.methods.icp.SurfaceGrid`, ~0.2 ms per 3072 queries) or the exact KD-tree index of the
+(:class:`~posereg.geometry.surface.SurfaceGrid`, ~0.2 ms per 3072 queries) or the exact KD-tree index of the
 dense surface, also built once (~0.9 ms per 3072 queries; a ``RaycastingScene`` of YCB-V's 15.7k-face
 meshes takes 12–17 ms).
 
@@ -21,9 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
-from posereg.methods.icp import SurfaceDistance, SurfaceGrid
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:

@@ -1,16 +1,28 @@
-"""Training: presets, the trainer (single process and DDP under torchrun) and checkpoints."""
+"""Training: presets, the trainer (single process and DDP under torchrun) and checkpoints.
 
-from posereg.training.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from posereg.training.presets import PRESETS, TrainConfig, make_config
-from posereg.training.trainer import TrainResult, train
+Names load on first use (PEP 562): inference reads checkpoints without importing the trainer.
+"""
 
-__all__ = [
-    "PRESETS",
-    "TrainConfig",
-    "TrainResult",
-    "load_checkpoint",
-    "make_config",
-    "read_checkpoint",
-    "save_checkpoint",
-    "train",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "PRESETS": "posereg.training.presets",
+    "TrainConfig": "posereg.training.presets",
+    "make_config": "posereg.training.presets",
+    "TrainResult": "posereg.training.trainer",
+    "train": "posereg.training.trainer",
+    "load_checkpoint": "posereg.training.checkpoint",
+    "read_checkpoint": "posereg.training.checkpoint",
+    "save_checkpoint": "posereg.training.checkpoint",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _WHERE:
+        return getattr(importlib.import_module(_WHERE[name]), name)
+    raise AttributeError(f"module 'posereg.training' has no attribute {name!r}")

@@ -46,21 +46,11 @@ from posereg.fsutil import atomic_write, clean_stale_temps, file_lock, write_jso
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.losses import nll_loss, svd_loss
 from posereg.models.dcp import build_model, matches_from_log_assignment, pose_from_matches
+from posereg.models.device import resolve_device
 from posereg.training import idam as idam_training
 from posereg.training.checkpoint import read_checkpoint, save_checkpoint
 from posereg.training.presets import TrainConfig
 from posereg.training.validation import summarize
-
-
-def resolve_device(device: str) -> torch.device:
-    """'auto' → CUDA when present, else CPU; 'cuda' without a GPU is a user error."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise PoseregError("--device cuda: no CUDA device is available")
-    if device not in ("cpu",) and not device.startswith("cuda"):
-        raise PoseregError(f"unknown device {device!r} (auto, cpu, cuda)")
-    return torch.device(device)
 
 
 @dataclass
