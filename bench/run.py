@@ -795,6 +795,14 @@ def write_report(
         ]
     with atomic_write(path) as f:
         f.write("\n".join(parts) + "\n")
+    figures = {
+        name: {
+            r.method: {**r.overall, "ms_per_instance": r.ms_per_instance, "n_targets": r.n_targets}
+            for r in rows
+        }
+        for name, rows in tables.items()
+    }
+    write_json(path.with_suffix(".json"), {"commit": commit(), "mode": mode.name, "tables": figures})
 
 
 # --- main ----------------------------------------------------------------------------------------
