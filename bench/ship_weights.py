@@ -5,7 +5,7 @@
 The checkpoint keeps what inference and ``train --init`` need (weights, model and training configs, step,
 best validation metrics), not the optimizer or RNG states, so it is about a third of ``best.pt``.
 ``dcp-mn.json`` records the recipe, the data, steps and hours, the held-out and real-check figures at the
-chosen step, and the bench figures (``--bench``: a JSON of rows, as ``bench.shipped`` writes). Replace the
+chosen step, and the bench figures (``--bench``: the JSON ``bench.run`` writes beside its report). Replace the
 shipped file only when the bench says better: every replacement stays in the history.
 """
 
@@ -36,6 +36,18 @@ def _hours(run: Path, step: int) -> float | None:
         return None
     batch = json.loads((run / "config.json").read_text())["batch_size"]
     return step * batch / logged[-1]["samples_per_s"] / 3600.0
+
+
+ROWS = ("dcp-mn-shipped", "dcp-mn-shipped+icp", "icp24+icp", "ppf+icp", "ransac+icp")
+KEYS = ("ar", "vsd", "mssd", "mspd", "rot_10", "add_0.1d", "ms_per_instance", "n_targets")
+
+
+def _bench_rows(figures: dict) -> dict:
+    """The shipped weights' rows and their baselines from ``bench.run``'s JSON (FIGURES beside the report)."""
+    out = {"commit": figures.get("commit"), "mode": figures.get("mode")}
+    for table, rows in figures.get("tables", {}).items():
+        out[table] = {m: {k: rows[m].get(k) for k in KEYS} for m in ROWS if m in rows}
+    return out
 
 
 def ship(run: Path, bench: dict | None, note: str, name: str = "dcp-mn") -> Path:
@@ -73,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--bench", type=Path, default=None, help="JSON of the bench figures it reached")
     ap.add_argument("--note", default="", help="one line on how it was trained")
     args = ap.parse_args(argv)
-    bench = json.loads(args.bench.read_text()) if args.bench else None
+    bench = _bench_rows(json.loads(args.bench.read_text())) if args.bench else None
     dst = ship(args.run, bench, args.note)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB) and {dst.with_suffix('.json').name}")
     return 0
