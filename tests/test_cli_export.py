@@ -57,7 +57,7 @@ def test_export_to_a_file_with_refinement(tiny_root, tmp_path, capsys):
     [
         (["--split", "val"], "split 'val' not found"),
         (["--method", "sift"], "unknown method 'sift'"),
-        (["--method", "dcp-mn"], "needs a trained checkpoint"),
+        (["--method", "idam-mn"], "needs a trained checkpoint (none ships for it)"),
         (["--method", "icp", "--icp-keep", "4"], "--icp-keep applies to ICP refinement: add --icp"),
         (["--method", "icp+icp", "--icp-keep", "0"], "--icp-keep must be >= 1, got 0"),
     ],

@@ -270,7 +270,7 @@ def test_registry_rejects_bad_requests(tmp_path):
     with pytest.raises(PoseregError, match="unknown method 'sift'"):
         make_method("sift")
     with pytest.raises(PoseregError, match="needs a trained checkpoint"):
-        make_method("dcp-mn")
+        make_method("idam-mn")
     missing = tmp_path / "run" / "best.pt"
     with pytest.raises(PoseregError, match=f"{missing}: checkpoint not found"):
         make_method("dcp-mn", checkpoint=missing)
