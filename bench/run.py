@@ -816,6 +816,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--work", type=Path, default=None, help="work folder (default work/bench[-quick])")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--parallel", type=int, default=2, help="networks trained at once (one thread each)")
+    ap.add_argument("--threads", type=int, default=None, help="torch threads (default: 1 per core)")
     ap.add_argument("--networks", default=",".join(n.name for n in NETWORKS), help="comma-separated subset")
     ap.add_argument(
         "--checkpoint", action="append", default=[], metavar="NAME=PATH", help="reuse a checkpoint"
@@ -825,7 +826,7 @@ def main(argv: list[str] | None = None) -> int:
     mode = MODES[args.mode or ("quick" if args.quick else "full")]
     work = args.work or ROOT / "work" / ("bench" if mode.name == "full" else f"bench-{mode.name}")
     work.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    torch.set_num_threads(args.threads or max(1, os.cpu_count() or 1))
 
     synth = make_synth(work, mode, args.seed)
     wanted = set(args.networks.split(","))
