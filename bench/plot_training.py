@@ -21,9 +21,17 @@ def rows(run: Path) -> tuple[list[dict], list[dict]]:
 
 
 def hours_at(step: int, log: list[dict], batch: int) -> float:
-    """Training hours to ``step`` from the throughput logged closest before it."""
-    before = [r for r in log if r["step"] <= step] or log[:1]
-    return step * batch / max(before[-1]["samples_per_s"], 1e-9) / 3600.0
+    """Training hours to ``step``: each logged interval's steps at the throughput logged at its end (a resumed
+    run restarts its throughput average, so the intervals add up across segments)."""
+    hours, prev = 0.0, 0
+    for r in sorted(log, key=lambda r: r["step"]):
+        upto = min(r["step"], step)
+        if upto > prev:
+            hours += (upto - prev) * batch / max(r["samples_per_s"], 1e-9) / 3600.0
+            prev = upto
+        if r["step"] >= step:
+            break
+    return hours
 
 
 def main(argv: list[str] | None = None) -> int:

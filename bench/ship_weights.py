@@ -29,13 +29,14 @@ MAX_BYTES = 10 * 1024 * 1024
 
 
 def _hours(run: Path, step: int) -> float | None:
-    """Training hours to ``step``, from the throughput logged in metrics.jsonl."""
-    rows = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines() if x.strip()]
-    logged = [r for r in rows if "samples_per_s" in r and r["step"] <= step]
-    if not logged:
+    """Training hours to ``step``, from the throughput logged in metrics.jsonl (bench/plot_training.py)."""
+    from bench.plot_training import hours_at, rows
+
+    _, log = rows(run)
+    if not log:
         return None
     batch = json.loads((run / "config.json").read_text())["batch_size"]
-    return step * batch / logged[-1]["samples_per_s"] / 3600.0
+    return hours_at(step, log, batch)
 
 
 ROWS = ("dcp-mn-shipped", "dcp-mn-shipped+icp", "icp24+icp", "ppf+icp", "ransac+icp")
