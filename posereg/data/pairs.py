@@ -83,14 +83,20 @@ class PairDataset(Dataset):
             "diameter": torch.tensor(float(c.diameter[row]) * M_PER_MM, dtype=torch.float32),
             "row": torch.tensor(row, dtype=torch.long),
         }
-        s2t, t2s = gt_assignment(
-            item["source"][None],
-            item["target"][None],
-            item["R"][None],
-            item["t"][None],
-            self.assign_ratio * item["diameter"],
-        )
-        item["src_to_tgt"], item["tgt_to_src"] = s2t[0], t2s[0]  # (M,), (N,)
-        # drawn last (the draws above are unchanged): seeds model-side sampling, e.g. IDAM training keypoints
-        item["seed"] = torch.tensor(int(rng.integers(1 << 62)), dtype=torch.long)
-        return item
+        return with_assignment(item, self.assign_ratio, rng)
+
+
+def with_assignment(item: dict[str, torch.Tensor], assign_ratio: float, rng: np.random.Generator) -> dict:
+    """A pair's item (source, target, R, t, diameter) completed with its GT assignment src_to_tgt (M,) and
+    tgt_to_src (N,) within ``assign_ratio`` × diameter, and a seed for model-side sampling (drawn last, so
+    the draws before it are unchanged; e.g. IDAM training keypoints)."""
+    s2t, t2s = gt_assignment(
+        item["source"][None],
+        item["target"][None],
+        item["R"][None],
+        item["t"][None],
+        assign_ratio * item["diameter"],
+    )
+    item["src_to_tgt"], item["tgt_to_src"] = s2t[0], t2s[0]  # (M,), (N,)
+    item["seed"] = torch.tensor(int(rng.integers(1 << 62)), dtype=torch.long)
+    return item

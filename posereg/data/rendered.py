@@ -22,8 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from posereg.data.assignment import gt_assignment
 from posereg.data.augment import RotationSchedule
+from posereg.data.pairs import with_assignment
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, draw, source_pool, target_cloud
 from posereg.geometry.render import DepthRenderer
@@ -227,13 +227,4 @@ class RenderedPairs(Dataset):
             "diameter": torch.tensor(float(model.info["diameter"]) * M_PER_MM, dtype=torch.float32),
             "row": torch.tensor(int(model.obj_id), dtype=torch.long),
         }
-        s2t, t2s = gt_assignment(
-            item["source"][None],
-            item["target"][None],
-            item["R"][None],
-            item["t"][None],
-            self.assign_ratio * item["diameter"],
-        )
-        item["src_to_tgt"], item["tgt_to_src"] = s2t[0], t2s[0]  # (M,), (N,)
-        item["seed"] = torch.tensor(int(rng.integers(1 << 62)), dtype=torch.long)
-        return item
+        return with_assignment(item, self.assign_ratio, rng)

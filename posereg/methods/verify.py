@@ -142,6 +142,7 @@ class Silhouette:
         self.K = np.asarray(view.K, np.float64)  # (3, 3)
         self.tau, self.radius = float(tau_mm), float(radius_px)
         self._nearest: np.ndarray | None = None  # (h', w', 2) nearest mask pixel of each crop pixel, lazily
+        self._inset: np.ndarray | None = None  # (h', w') px from each mask pixel to the mask's border, lazily
         vs, us = np.nonzero(mask)
         self.empty = len(us) == 0
         if self.empty:
@@ -174,16 +175,11 @@ class Silhouette:
         mask pixels at least ``inset_px`` inside its border count (depth and mask disagree at the edge)."""
         if self.empty:
             return np.zeros(len(poses))
-        if getattr(self, "_inset", None) is None:
+        if self._inset is None:
             import cv2
 
             self._inset = cv2.distanceTransform((self.off == 0).astype(np.uint8), cv2.DIST_L2, 3)  # (h', w')
-        R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
-        q = samples[None] @ R.transpose(0, 2, 1) + t[:, None]  # (H, S, 3) camera frame
-        facing = np.einsum("hsk,hsk->hs", normals[None] @ R.transpose(0, 2, 1), q) < 0  # (H, S)
-        z = np.maximum(q[..., 2], 1e-6)  # (H, S)
-        u = np.rint(self.K[0, 0] * q[..., 0] / z + self.K[0, 2]).astype(np.int64)  # (H, S) px
-        v = np.rint(self.K[1, 1] * q[..., 1] / z + self.K[1, 2]).astype(np.int64)
+        q, facing, u, v = self._pixels(samples, normals, poses)
         cu, cv = u - self.u0, v - self.v0
         ch, cw = self.off.shape
         inside = (cu >= 0) & (cu < cw) & (cv >= 0) & (cv < ch)
@@ -206,17 +202,25 @@ class Silhouette:
             self._nearest = (on[label - 1][..., ::-1] + [self.u0, self.v0]).astype(np.float64)  # (h', w', 2)
         return self._nearest[cv, cu]
 
-    def project(
+    def _pixels(
         self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
-        """The samples (S, 3) under each pose (H, 4, 4): camera-frame points (H, S, 3), visible (H, S), px
-        off the mask (H, S) (∞ outside the crop) and their crop pixels (cu, cv) (H, S) each (clipped)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The samples (S, 3) under each pose (H, 4, 4): camera-frame points (H, S, 3), facing the camera
+        (H, S), and their pixels u, v (H, S) (rounded, unclipped)."""
         R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
         q = samples[None] @ R.transpose(0, 2, 1) + t[:, None]  # (H, S, 3) camera frame
         facing = np.einsum("hsk,hsk->hs", normals[None] @ R.transpose(0, 2, 1), q) < 0  # (H, S)
         z = np.maximum(q[..., 2], 1e-6)  # (H, S)
         u = np.rint(self.K[0, 0] * q[..., 0] / z + self.K[0, 2]).astype(np.int64)  # (H, S) px
         v = np.rint(self.K[1, 1] * q[..., 1] / z + self.K[1, 2]).astype(np.int64)
+        return q, facing, u, v
+
+    def project(
+        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray]]:
+        """The samples (S, 3) under each pose (H, 4, 4): camera-frame points (H, S, 3), visible (H, S), px
+        off the mask (H, S) (∞ outside the crop) and their crop pixels (cu, cv) (H, S) each (clipped)."""
+        q, facing, u, v = self._pixels(samples, normals, poses)
         h, w = self.depth.shape
         seen = facing & (q[..., 2] > 0) & (u >= 0) & (u < w) & (v >= 0) & (v < h)  # (H, S)
         d = self.depth[np.clip(v, 0, h - 1), np.clip(u, 0, w - 1)]  # (H, S) observed depth

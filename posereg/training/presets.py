@@ -107,6 +107,17 @@ PRESETS_CPU_MODEL = ModelConfig(
     sinkhorn_iters=20,
 )
 
+CPU = TrainConfig(
+    preset="cpu",
+    model=PRESETS_CPU_MODEL,
+    iterations=7000,
+    batch_size=8,
+    nll_balance=0.5,
+    rotation=RotationSchedule(30.0, 70.0, 900),
+    val_every=250,
+    val_size=64,
+)
+
 PRESETS: dict[str, TrainConfig] = {
     "paper": TrainConfig(
         preset="paper",
@@ -119,23 +130,12 @@ PRESETS: dict[str, TrainConfig] = {
         ckpt_every=200,
         log_every=20,
     ),
-    "cpu": TrainConfig(
-        preset="cpu",
-        model=PRESETS_CPU_MODEL,
-        iterations=7000,
-        batch_size=8,
-        nll_balance=0.5,
-        rotation=RotationSchedule(30.0, 70.0, 900),
-        val_every=250,
-        val_size=64,
-    ),
-    "long": TrainConfig(
+    "cpu": CPU,
+    # the cpu network and curriculum for a 2–3 hour run: twice the steps, the rate decayed on a cosine
+    "long": replace(
+        CPU,
         preset="long",
-        model=PRESETS_CPU_MODEL,
         iterations=14_000,
-        batch_size=8,
-        nll_balance=0.5,
-        rotation=RotationSchedule(30.0, 70.0, 900),
         lr_schedule="cosine",
         val_every=500,
         val_size=128,
