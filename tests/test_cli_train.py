@@ -95,3 +95,20 @@ def test_bop_root_is_prepared_into_the_run_folder(tmp_path, capsys):
     args = ["train", "--data", str(root), "--preset", "tiny", "--out", str(out), "--iterations", "2"]
     assert main([*args, "--device", "cpu"]) == 0
     assert (out / "cache" / "meta.json").is_file() and (out / "last.pt").is_file()
+
+
+def test_symmetries_pair_with_render_folders(tmp_path, capsys):
+    from posereg.synth.writer import _write_models, make_models
+
+    _write_models(tmp_path, make_models(2, np.random.default_rng(0)), None)
+    models = tmp_path / "models"
+    base = ["train", "--preset", "tiny", "--out", str(tmp_path / "run"), "--device", "cpu"]
+    assert main([*base, "--online", "--symmetries", str(tmp_path / "x.json")]) == 2
+    assert "--symmetries goes with --render" in _err_line(capsys)
+    two = ["--symmetries", str(models / "models_info.json")] * 2
+    assert main([*base, "--render", str(models), *two]) == 2
+    assert "one --symmetries per --render" in _err_line(capsys)
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"1": {"diameter": 10, "symmetries_continuous": [{"offset": [0, 0, 0]}]}}')
+    assert main([*base, "--render", str(models), "--symmetries", str(bad), "--iterations", "1"]) == 2
+    assert "bad.json" in _err_line(capsys)

@@ -106,3 +106,59 @@ def test_cosine_schedule_decays_to_its_floor():
     assert learning_rate(cfg, 50) == pytest.approx(0.55e-3)
     assert learning_rate(cfg, 100) == pytest.approx(1e-4)
     assert learning_rate(dataclasses.replace(cfg, lr_schedule="constant"), 100) == pytest.approx(1e-3)
+
+
+def _symmetric_models() -> list:
+    """A cylinder (continuous axis z) and a box (three 180° turns) as BOP models with their annotations."""
+    import trimesh
+
+    from posereg.geometry.transforms import diameter_of
+    from posereg.synth.writer import Model
+
+    out = []
+    turns = [
+        np.diag([1.0, -1.0, -1.0, 1.0]),
+        np.diag([-1.0, 1.0, -1.0, 1.0]),
+        np.diag([-1.0, -1.0, 1.0, 1.0]),
+    ]
+    shapes = [
+        (
+            trimesh.creation.cylinder(radius=40.0, height=150.0, sections=64),
+            {"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]},
+        ),
+        (
+            trimesh.creation.box(extents=(60.0, 100.0, 180.0)),
+            {"symmetries_discrete": [T.ravel().tolist() for T in turns]},
+        ),
+    ]
+    for i, (mesh, sym) in enumerate(shapes):
+        V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+        out.append(Model(i + 1, V, F, {"diameter": diameter_of(V), **sym}))
+    return out
+
+
+def test_symmetric_objects_carry_every_equivalent_gt_pose():
+    spec = dataclasses.replace(SPEC, n_procedural=0, symmetry_candidates=24)
+    ds = RenderedPairs(_symmetric_models(), 128, 96, 1 / 15, seed=0, spec=spec, length=10)
+    for g in range(4):
+        item = ds[g]
+        assert item["sym_src_to_tgt"].shape == (24, 128) and item["sym_R"].shape == (24, 3, 3)
+        torch.testing.assert_close(item["sym_R"][0], item["R"])  # the identity comes first
+        torch.testing.assert_close(item["sym_src_to_tgt"][0], item["src_to_tgt"], rtol=0, atol=0)
+        angles = [rotation_error_deg(item["R"].double().numpy(), R.double().numpy()) for R in item["sym_R"]]
+        assert max(angles) > 150.0  # a half turn (box) or the far side of the axis (cylinder)
+        # under every candidate the object's surface still lies on the view: a frame mistake would move it
+        n_gt = int((item["src_to_tgt"] < 96).sum())
+        for k in range(24):
+            assert int((item["sym_src_to_tgt"][k] < 96).sum()) > 0.6 * n_gt, (g, k)
+
+
+def test_asymmetric_objects_repeat_the_identity_candidate():
+    spec = dataclasses.replace(SPEC, symmetry_candidates=4)
+    item = _pairs(spec=spec)[0]
+    assert item["sym_tgt_to_src"].shape == (4, 48)
+    for k in range(4):
+        torch.testing.assert_close(item["sym_tgt_to_src"][k], item["tgt_to_src"], rtol=0, atol=0)
+    plain = _pairs()[0]  # the symmetry candidates draw nothing: the rest of the item is unchanged
+    for key in plain:
+        assert torch.equal(plain[key], item[key]), key

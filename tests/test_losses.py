@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from posereg.geometry.transforms import random_rotation
-from posereg.losses import nll_loss, soft_pose, svd_loss
+from posereg.losses import choose_symmetry, nll_loss, soft_pose, svd_loss
 
 
 def test_nll_equals_hand_computed_value():
@@ -53,3 +53,21 @@ def test_svd_loss_zero_for_the_true_assignment_and_differentiable():
     assert float(svd_loss(wrong, x, y, R, t)) > 1e-2
     loss.backward()
     assert torch.isfinite(logits.grad).all()
+
+
+def test_choose_symmetry_keeps_the_candidate_the_prediction_agrees_with():
+    torch.manual_seed(0)
+    B, K, M, N = 3, 4, 6, 5
+    s2t = torch.randint(0, N + 1, (B, K, M))
+    t2s = torch.full((B, K, N), M)
+    favoured = torch.tensor([2, 0, 3])
+    log_p = torch.full((B, M + 1, N + 1), math.log(0.01))
+    for b in range(B):
+        log_p[b, torch.arange(M), s2t[b, favoured[b]]] = math.log(0.9)  # the prediction follows one candidate
+    for balance in (None, 0.5):
+        got_s2t, got_t2s = choose_symmetry(log_p, s2t, t2s, balance)
+        for b in range(B):
+            assert torch.equal(got_s2t[b], s2t[b, favoured[b]])
+            assert torch.equal(got_t2s[b], t2s[b, favoured[b]])
+    same = choose_symmetry(log_p, s2t[:, :1].expand(B, K, M), t2s[:, :1].expand(B, K, N), 0.5)
+    assert torch.equal(same[0], s2t[:, 0])  # one distinct candidate: the plain GT

@@ -6,7 +6,7 @@ import math
 
 import torch
 
-from posereg.losses_idam import (
+from posereg.losses.idam import (
     idam_loss,
     match_nll,
     negative_entropy,

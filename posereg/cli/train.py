@@ -65,23 +65,43 @@ def _load_data(data: Path, out: Path, split: str | None, n_target: int, seed: in
     return cache
 
 
-def _online(render: list[Path], procedural: int) -> OnlineData:
-    """Models folders (obj_*.ply) or BOP roots (their models/) to render pairs of, plus procedural objects."""
-    from posereg.data.rendered import OnlineData, RenderSpec
+def _online(render: list[Path], procedural: int, symmetries: list[Path]) -> OnlineData:
+    """Models folders (obj_*.ply) or BOP roots (their models/) to render pairs of, plus procedural objects.
+
+    symmetries: models_info.json files (e.g. from ``posereg symmetries``), one per --render in order, whose
+    symmetry annotations replace the folder's own. Any annotated symmetry turns on symmetry-aware GT."""
+    from dataclasses import replace
+
+    from posereg.bop.io import read_models_info
+    from posereg.data.rendered import SYMMETRY_CANDIDATES, OnlineData, RenderSpec
     from posereg.synth.writer import load_models
 
+    if symmetries and len(symmetries) != len(render):
+        raise input_error(None, f"give one --symmetries per --render ({len(symmetries)} for {len(render)})")
     models, sources = [], []
-    for r in render:
+    for i, r in enumerate(render):
         folder = r / "models" if (r / "models").is_dir() else r
         if not folder.is_dir():
             raise input_error(r, "not found (expected a models folder with obj_NNNNNN.ply or a BOP root)")
-        models += load_models(folder)
-        sources.append(str(folder))
+        loaded = load_models(folder)
+        if symmetries:
+            info = read_models_info(symmetries[i])
+            keys = ("symmetries_discrete", "symmetries_continuous")
+            loaded = [
+                replace(m, info={**m.info, **{k: info.get(m.obj_id, {}).get(k, []) for k in keys}})
+                for m in loaded
+            ]
+            sources.append(f"{folder} (symmetries: {symmetries[i]})")
+        else:
+            sources.append(str(folder))
+        models += loaded
+    annotated = any(m.info.get("symmetries_discrete") or m.info.get("symmetries_continuous") for m in models)
     if procedural < 0:
         raise input_error(None, f"--procedural must be ≥ 0, got {procedural}")
     if procedural == 0 and not models:
         raise input_error(None, "--procedural 0 needs at least one --render models folder")
-    return OnlineData(models, RenderSpec(n_procedural=procedural), sources)
+    spec = RenderSpec(n_procedural=procedural, symmetry_candidates=SYMMETRY_CANDIDATES if annotated else 0)
+    return OnlineData(models, spec, sources)
 
 
 def _check_data(check: Path, out: Path, n_target: int, seed: int) -> PairCache:
@@ -124,6 +144,11 @@ def train(
     ),
     online: bool = typer.Option(
         False, "--online", help="Render pairs on the fly from procedural objects only (no --render)."
+    ),
+    symmetries: list[Path] = typer.Option(
+        None,
+        "--symmetries",
+        help="models_info.json with symmetries for the --render folder in the same place (repeatable).",
     ),
     check: Path = typer.Option(
         None, "--check", help="Also score this cache or BOP root (e.g. real frames) at every validation."
@@ -184,12 +209,14 @@ def train(
         raise input_error(
             None, "give either --data (a cache or BOP root) or --render/--online (pairs rendered)"
         )
+    if symmetries and not render:
+        raise input_error(None, "--symmetries goes with --render")
     if procedural is not None and not render:
         raise input_error(None, "--procedural goes with --render")
     if data is not None:
         source: PairCache | OnlineData = _load_data(data, out, split, config.model.n_target, seed, workers)
     else:
-        source = _online(render or [], 1024 if procedural is None else procedural)
+        source = _online(render or [], 1024 if procedural is None else procedural, symmetries or [])
     check_cache = _check_data(check, out, config.model.n_target, seed) if check is not None else None
     progress = Progress(
         TextColumn("[bold]train[/]"),

@@ -86,10 +86,20 @@ class PairDataset(Dataset):
         return with_assignment(item, self.assign_ratio, rng)
 
 
-def with_assignment(item: dict[str, torch.Tensor], assign_ratio: float, rng: np.random.Generator) -> dict:
+def with_assignment(
+    item: dict[str, torch.Tensor],
+    assign_ratio: float,
+    rng: np.random.Generator,
+    symmetries: np.ndarray | None = None,
+) -> dict:
     """A pair's item (source, target, R, t, diameter) completed with its GT assignment src_to_tgt (M,) and
     tgt_to_src (N,) within ``assign_ratio`` × diameter, and a seed for model-side sampling (drawn last, so
-    the draws before it are unchanged; e.g. IDAM training keypoints)."""
+    the draws before it are unchanged; e.g. IDAM training keypoints).
+
+    symmetries: (K, 4, 4) transforms of the *source* frame (t in metres) that map the object onto itself,
+    the identity first. They add sym_src_to_tgt (K, M), sym_tgt_to_src (K, N) and sym_R (K, 3, 3): the GT
+    pose composed with each symmetry, from which the loss takes the one the prediction is closest to.
+    """
     s2t, t2s = gt_assignment(
         item["source"][None],
         item["target"][None],
@@ -98,5 +108,18 @@ def with_assignment(item: dict[str, torch.Tensor], assign_ratio: float, rng: np.
         assign_ratio * item["diameter"],
     )
     item["src_to_tgt"], item["tgt_to_src"] = s2t[0], t2s[0]  # (M,), (N,)
+    if symmetries is not None:
+        S = torch.from_numpy(np.asarray(symmetries, dtype=np.float32))  # (K, 4, 4)
+        K = len(S)
+        R = item["R"][None] @ S[:, :3, :3]  # (K, 3, 3): x ↦ R (S x + s) + t
+        t = S[:, :3, 3] @ item["R"].T + item["t"]  # (K, 3)
+        s2t, t2s = gt_assignment(
+            item["source"][None].expand(K, -1, -1),
+            item["target"][None].expand(K, -1, -1),
+            R,
+            t,
+            assign_ratio * item["diameter"],
+        )
+        item["sym_src_to_tgt"], item["sym_tgt_to_src"], item["sym_R"] = s2t, t2s, R
     item["seed"] = torch.tensor(int(rng.integers(1 << 62)), dtype=torch.long)
     return item

@@ -28,6 +28,7 @@ from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, draw, source_pool, target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import random_rotation
+from posereg.metrics.symmetry import symmetry_transforms
 from posereg.synth.noise import SensorNoise, apply_sensor_noise, misalign_mask
 from posereg.synth.objects import OBJECT_KINDS, make_object, object_diameters
 from posereg.synth.writer import Model, sample_scene
@@ -36,6 +37,8 @@ from posereg.units import M_PER_MM
 _OBJECT_STREAM = 104_729  # seeds procedural object i: default_rng([seed, _OBJECT_STREAM, i])
 _VAL_STREAM = 2  # the held-out pairs' stream (training uses stream 1)
 _FULL_IMAGE = (640, 480)  # the virtual sensor's image; the crop is cut from it
+SYMMETRY_CANDIDATES = 24  # K when models carry symmetries: 2 × 12 covers a can with a flip
+_TURNS_PER_AXIS = 12  # a continuous symmetry's candidates: the prediction is ≤ 15° from one of them
 
 
 @dataclass(frozen=True)
@@ -48,12 +51,25 @@ class RenderSpec:
     min_visib: float = 0.3  # visible fraction of the object's silhouette
     min_points: int = 200  # valid depth pixels inside the mask (at full resolution)
     crop_px: int = 0  # longest side of the rendered crop; 0: from n_target (128 up to 256 points, else 256)
+    symmetry_candidates: int = 0  # K > 0: the GT under each annotated symmetry (≤ K) goes to the loss
     noise: SensorNoise = field(default_factory=SensorNoise)
 
     def to_dict(self) -> dict:
         from dataclasses import asdict
 
         return asdict(self)
+
+
+def symmetry_candidates(info: dict, k: int) -> np.ndarray:
+    """An object's symmetries as (k, 4, 4) model-frame transforms (mm), identity first, padded with it.
+
+    A continuous axis is cut into 12 turns of 30°; more than ``k`` transforms are thinned evenly."""
+    S = symmetry_transforms(
+        info.get("symmetries_discrete"), info.get("symmetries_continuous"), np.pi / _TURNS_PER_AXIS + 1e-9
+    )  # (S, 4, 4)
+    if len(S) > k:
+        S = S[np.round(np.linspace(0, len(S), k, endpoint=False)).astype(int)]
+    return np.concatenate([S, np.repeat(np.eye(4)[None], k - len(S), axis=0)])
 
 
 def crop_side(spec: RenderSpec, n_target: int) -> int:
@@ -227,4 +243,11 @@ class RenderedPairs(Dataset):
             "diameter": torch.tensor(float(model.info["diameter"]) * M_PER_MM, dtype=torch.float32),
             "row": torch.tensor(int(model.obj_id), dtype=torch.long),
         }
-        return with_assignment(item, self.assign_ratio, rng)
+        k = self.spec.symmetry_candidates
+        if k < 1:
+            return with_assignment(item, self.assign_ratio, rng)
+        S = symmetry_candidates(model.info, k)  # (K, 4, 4) model frame, mm
+        S_src = np.repeat(np.eye(4)[None], k, axis=0)  # in the source' frame (x' = A x), metres
+        S_src[:, :3, :3] = A @ S[:, :3, :3] @ A.T
+        S_src[:, :3, 3] = S[:, :3, 3] @ A.T * M_PER_MM
+        return with_assignment(item, self.assign_ratio, rng, S_src)

@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from posereg.geometry.transforms import rotation_error_deg
-from posereg.losses_idam import idam_loss
+from posereg.losses.idam import idam_loss
 from posereg.models.config import IDAM_TYPES
 from posereg.models.idam import IDAMOutput, keypoint_labels, training_keypoints
 from posereg.training.validation import summarize

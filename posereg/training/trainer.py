@@ -44,7 +44,7 @@ from posereg.data.rendered import OnlineData, RenderedPairs
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import atomic_write, clean_stale_temps, file_lock, write_json
 from posereg.geometry.transforms import rotation_error_deg
-from posereg.losses import nll_loss, svd_loss
+from posereg.losses import choose_symmetry, nll_loss, svd_loss
 from posereg.models.dcp import build_model, matches_from_log_assignment, pose_from_matches
 from posereg.models.device import resolve_device
 from posereg.training import idam as idam_training
@@ -103,7 +103,11 @@ def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[to
         return loss, out
     log_p = model(batch["source"], batch["target"])  # (B, M+1, N+1)
     if config.loss == "nll":
-        return nll_loss(log_p, batch["src_to_tgt"], batch["tgt_to_src"], config.nll_balance), log_p
+        s2t, t2s = batch["src_to_tgt"], batch["tgt_to_src"]  # (B, M), (B, N)
+        if "sym_src_to_tgt" in batch:  # a symmetric object: the equivalent GT closest to the prediction
+            sym = batch["sym_src_to_tgt"], batch["sym_tgt_to_src"]  # (B, K, M), (B, K, N)
+            s2t, t2s = choose_symmetry(log_p, *sym, config.nll_balance)
+        return nll_loss(log_p, s2t, t2s, config.nll_balance), log_p
     return svd_loss(log_p, batch["source"], batch["target"], batch["R"], batch["t"]), log_p
 
 
@@ -163,8 +167,10 @@ def evaluate_batches(model: nn.Module, loader, config: TrainConfig, device: torc
         n_pred += int(keep.sum())
         n_true += int((keep & (src_idx == gt_src)).sum())
         n_gt += int((gt_src < M).sum())
+        gt = batch["sym_R"] if "sym_R" in batch else batch["R"][:, None]  # (B, K, 3, 3): equivalent GT poses
         for b in range(len(R)):
-            rot.append(rotation_error_deg(R[b].double().cpu().numpy(), batch["R"][b].double().cpu().numpy()))
+            est = R[b].double().cpu().numpy()
+            rot.append(min(rotation_error_deg(est, g.double().cpu().numpy()) for g in gt[b]))
     return summarize(losses, n_pred, n_true, n_gt, rot)
 
 

@@ -37,6 +37,36 @@ def nll_loss(
     return -(balance * pos + (1.0 - balance) * neg)
 
 
+@torch.no_grad()
+def choose_symmetry(
+    log_p: torch.Tensor, src_to_tgt: torch.Tensor, tgt_to_src: torch.Tensor, balance: float | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The GT assignment, among a symmetric object's equivalent ones, that the prediction is closest to.
+
+    log_p: (B, M+1, N+1); src_to_tgt: (B, K, M), tgt_to_src: (B, K, N), the K assignments of the GT pose
+    composed with each symmetry of the object (repeats pad objects with fewer). Each sample keeps the
+    candidate of lowest NLL (:func:`nll_loss` per sample) → (src_to_tgt (B, M), tgt_to_src (B, N)).
+    """
+    B, K, M = src_to_tgt.shape
+    N = tgt_to_src.shape[2]
+    scores = log_p[:, None, :M, :].expand(B, K, M, N + 1)  # (B, K, M, N+1), a view
+    rows = torch.gather(scores, 3, src_to_tgt[..., None]).squeeze(-1)  # (B, K, M)
+    cols = log_p[:, None, M, :N]  # (B, 1, N): bin row
+    unmatched_cols = tgt_to_src == M  # (B, K, N)
+    if balance is None:
+        total = rows.sum(-1) + (cols * unmatched_cols).sum(-1)
+        loss = -total / (M + unmatched_cols.sum(-1))  # (B, K)
+    else:
+        matched = src_to_tgt < N  # (B, K, M)
+        pos = (rows * matched).sum(-1) / matched.sum(-1).clamp_min(1)
+        n_neg = (~matched).sum(-1) + unmatched_cols.sum(-1)
+        neg = ((rows * ~matched).sum(-1) + (cols * unmatched_cols).sum(-1)) / n_neg.clamp_min(1)
+        loss = -(balance * pos + (1.0 - balance) * neg)  # (B, K)
+    k = loss.argmin(dim=1)  # (B,)
+    b = torch.arange(B, device=log_p.device)
+    return src_to_tgt[b, k], tgt_to_src[b, k]
+
+
 def soft_pose(
     log_p: torch.Tensor, source: torch.Tensor, target: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
