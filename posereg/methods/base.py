@@ -38,11 +38,9 @@ def centre_behind(target: np.ndarray, diameter: float, rel: float = FRONT_OFFSET
     """Where a start puts the model centre (3,), camera frame, mm: the centroid of the target (N, 3) pushed
     ``rel``·diameter further along the viewing ray.
 
-    A view shows the surface facing the camera, whose centroid lies in front of the object's centre. On
-    renders of the 7 procedural object kinds (8° and 20° from identity) the offset 0.2 raised ICP's success
-    (< 2°, < 5 mm) from 3 of 14 to 11 of 14; on the 260 real YCB-V instances, placing the learned methods'
-    24 verified hypotheses this way instead of centroid on centroid raised DCP-MN+ICP's AR from 0.740 to
-    0.753 (docs/EXPERIMENTS.md).
+    A view shows the surface facing the camera, whose centroid lies in front of the object's centre: centroid
+    on centroid puts the model too near the camera. Measurements: docs/EXPERIMENTS.md, "Design notes moved
+    from the code".
     """
     c = np.asarray(target, np.float64).mean(0)  # (3,)
     return c + rel * diameter * c / max(float(np.linalg.norm(c)), 1e-9)

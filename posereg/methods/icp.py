@@ -36,7 +36,7 @@ _REG = o3d.pipelines.registration
 ALIGN_ITERATIONS = 6  # point-to-plane steps per stage of the multi-start form (at most)
 ALIGN_POINTS = 128  # scene points it aligns (all starts together; the ranking uses every point)
 # its distances × diameter: the starts are placed already, so it begins nearer than the single start's
-# (0.25, 0.1, 0.05), which pulled rotated starts into wrong basins (YCB-V +icp AR 0.684 vs 0.690)
+# (0.25, 0.1, 0.05), which pulled rotated starts into wrong basins
 STARTS_SCHEDULE_REL = (0.2, 0.1)
 
 

@@ -1,26 +1,13 @@
 """Registration with a trained network checkpoint (DCP-MN; any model with the uniform ``predict`` API).
 
-mm ↔ m conversion happens here, at the edge: callers pass mm, the network sees metres.
-
-Rotation hypotheses: with ``hypotheses=24`` the source is pre-rotated by each of the 24 cube-group rotations
-G_h and every (pair, hypothesis) runs in one batched forward pass; the network estimates the residual
-(R_h, t_h) from G_h·X to Y and the pose is (R_h G_h, t_h). Every rotation lies within 62.8° of some G_h, so a
-network trained on a limited relative-rotation range (the ``cpu`` preset) covers SO(3). The kept hypothesis is
-the one with the highest *fitness* — the fraction of target points with a transformed source point within
-``assign_ratio × diameter`` (the distance the network was trained to call a match), by ``torch.cdist`` —
-ties broken by the network's confidence; its pose from each hypothesis comes back, in that order, as the
-result's ``candidates`` (except those the network left within UNTURNED_DEG of their hypothesis: the hypothesis
-stands for them), followed by the hypotheses themselves (G_h about the source centroid, placed behind the
-target centroid as ``icp`` places its starts: :func:`~posereg.methods.base.centre_behind`), which ICP
-refinement verifies too (:mod:`posereg.methods.refine`): a network that moves a right start away cannot
-lose it then (docs/EXPERIMENTS.md). ``init`` (a 4×4 pose), when given, replaces the
-hypotheses by its rotation.
-
-CPU forward passes run in ``torch.inference_mode`` with ``threads`` intra-op threads (default: torch's, one
-per core). Every op of a pair is small (a 3 MB score map), so on cores shared with other work each OpenMP
-barrier waits for a descheduled thread (on this 2-core VM under heavy load, 2 threads made the paper-size
-network ~6× slower than 1): pass ``threads=1`` when the cores are busy. ``precision`` 'auto' runs DCP's
-transformer in bfloat16 on CPUs with native bfloat16 units (:mod:`posereg.models.precision`).
+Callers pass mm, the network sees metres (converted here, at the edge). ``hypotheses=24`` turns the source by
+each cube-group rotation G_h (every rotation lies within 62.8° of one, so a network trained on a limited range
+covers SO(3)), all (pair, hypothesis) in one batch; the residual (R_h, t_h) gives the pose (R_h G_h, t_h).
+``candidates``: the poses by fitness (the fraction of target points within ``assign_ratio × diameter`` of the
+moved source; ties: the network's confidence), then the hypotheses themselves placed behind the target
+centroid (:func:`~posereg.methods.base.centre_behind`), so refinement still verifies a start the network moved
+away. ``init`` replaces the hypotheses by its rotation. CPU passes use ``threads`` (1 on busy cores: each
+OpenMP barrier waits for a descheduled thread); ``precision`` 'auto': bfloat16 where the CPU has native units.
 """
 
 from __future__ import annotations
@@ -68,7 +55,7 @@ def keep_freed_memory() -> bool:
     A forward pass allocates and frees tens of MB of temporaries; by default glibc serves blocks above 128 KB
     with fresh ``mmap`` pages and unmaps them on free, so every pass pays page faults and cold cache lines
     again (what PyTorch's CPU tuning guide fixes with jemalloc/tcmalloc). Raising the mmap and trim
-    thresholds does the same in-process: ~10 % on the paper-size DCP-MN here. False where there is no glibc.
+    thresholds does the same in-process. False where there is no glibc.
     """
     try:
         libc = ctypes.CDLL(None)
@@ -92,8 +79,7 @@ def torch_threads(n: int | None) -> Iterator[None]:
 
 
 # a network pose turned less than this (degrees) from its hypothesis is not verified on its own (unless it is
-# the pose): on the 260 real YCB-V instances its hypothesis, placed behind the centroid, does as well (AR
-# 0.752 vs 0.753 verifying both, subset 0.761 vs 0.762) at 9 ms less verification (docs/EXPERIMENTS.md)
+# the pose): its hypothesis, placed behind the centroid, verifies as well at less cost
 UNTURNED_DEG = 5.0
 
 

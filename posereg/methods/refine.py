@@ -1,46 +1,13 @@
 """ICP refinement that composes with any registration method (docs/DESIGN.md §4).
 
-``Refined(method)`` runs the method, then verifies and refines its poses against the model:
-
-1. **Coarse**, every start at once (``methods/verify.py``): the method's first ``candidates`` ranked poses
-   (default: its ``default_candidates``; the learned methods return one per rotation hypothesis and then
-   the hypotheses themselves, PPF its pose clusters, ``icp --hypotheses 24`` its 24 aligned starts; others
-   one pose), near-duplicates (< 5°, < 5 % of the diameter from a better-ranked one) dropped, get
-   point-to-plane ICP of 128 scene points to the dense model surface (nearest samples looked up in
-   a voxel grid, :class:`~posereg.geometry.surface.SurfaceGrid`) at 2× and 1× ``max_distance_mm`` (≤ 6 steps
-   each).
-2. **Rank**: by the mean distance of 256 scene points to the model surface, each truncated at
-   ``max_distance_mm``/2, over that cap; when the :class:`~posereg.methods.base.View` is known, plus
-   ``SILHOUETTE_WEIGHT`` × how far the model's visible samples fall off the instance mask
-   (:class:`~posereg.methods.verify.Silhouette`) and ``FREE_SPACE_WEIGHT`` × how far those on the mask stand
-   in front of the observed depth (free space the camera saw through: an upside-down bowl, a mug turned
-   with its handle towards the camera). Lower is better; near-duplicate poses (< 5°, < 5 % of
-   the diameter) count once.
-3. **Fine**: the best ``keep`` get the same point-to-plane ICP on all scene points with exact nearest
-   samples (a KD-tree built once per object) at ``max_distance_mm``, and, when the view is known, the
-   model's visible samples that fall off the instance mask are pulled back onto it in the same steps
-   (:class:`~posereg.methods.verify.MaskPull`), depth and mask both weighed as L1 costs at the ranking's
-   exchange rate (``L1_FLOOR``); the best of them by the same ranking is the pose. Without a view, it then
-   gets Open3D ICP (point-to-point as the official code, or point-to-plane on the mesh normals, ``mode``)
-   at half that distance.
-
-Batched methods stay batched: the inner :meth:`register_batch` runs first, refinement per instance after.
-The score becomes the fitness (inlier fraction of the target within ``max_distance_mm``), comparable across
-methods. Why this design (docs/EXPERIMENTS.md): the right pose is often not the network's first pick but is
-within an ICP basin of one of its hypotheses, so every hypothesis is aligned before any is chosen. Aligned
-point-to-point, a box or a can creeps along its faces and the right hypothesis often ranks below a flip
-that fits the visible side as well; point-to-plane lets faces slide and converges in a few steps: on the 260
-real YCB-V instances (the `cpu` DCP-MN, 24 hypotheses) the picks within MSSD < 0.1·diameter went from 106
-to 143 and the stage from 52 to 29 ms, and Open3D ICP, which rebuilds a KD-tree of the model surface per
-call (~4 ms of a ~6.5 ms call), now runs once. The truncated mean distance ranks better than the fraction of
-points within the threshold, which saturates (78.8 vs 76.1 % < 10° on a synthetic split); scene-to-model
-distances cannot see a pose that fits the visible points but puts the rest of the object where the camera
-saw something else, the silhouette term does (YCB-V AR 0.501 → 0.555 when it came). Depth-only ICP then
-let the picks drift where depth and mask disagree by a few pixels, and a flipped pose often ranked above the
-drifted right one: pulling the picks onto the mask as well raised YCB-V AR from 0.696 to 0.740 (DCP-MN+ICP).
-Least squares still let the few far pairs (mask-edge pixels, a neighbour) raise the very cost the picks are
-ranked by; reweighing them as L1 costs gave +0.008 to +0.024 on YCB-V across DCP-MN, PPF and ICP from 24
-hypotheses (docs/EXPERIMENTS.md, session 10).
+``Refined(method)`` runs the method (batched), then per instance (batched steps: methods/verify.py): its first
+``candidates`` poses, near-duplicates (< 5°, < 5 % of the diameter) once, are all aligned point-to-plane and
+ranked by the scene points' truncated mean distance to the model plus, with a :class:`View`, the silhouette
+(off the mask) and free-space (in front of the observed depth) terms; the best ``keep`` are aligned on every
+scene point, the mask pulling the silhouette back (depth and mask as L1 costs), and the best by the same
+ranking is the pose (no view: Open3D ICP at half the distance), scored by its fitness. Why: the right pose is
+often in an ICP basin of some hypothesis, not the first pick, so every hypothesis is aligned before any is
+chosen. Measurements: docs/EXPERIMENTS.md, "Design notes moved from the code".
 """
 
 from __future__ import annotations
@@ -170,9 +137,9 @@ class Refined(RegistrationMethod):
         samples: tuple[np.ndarray, np.ndarray] | None,
     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
-        truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess of
-        the model's ``samples`` (points, normals) when the view is known. The returned function maps scene
-        points (P, 3) and poses (H, 4, 4) → (H,)."""
+        truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess and
+        FREE_SPACE_WEIGHT × the free space of the model's ``samples`` (points, normals) when the view is
+        known. The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
         tau = self.max_distance_mm / 2
         if sil is None or samples is None:
             return lambda pts, poses: surface_fitness(fine, pts, poses, tau)[1] / tau

@@ -1,18 +1,11 @@
 """Candidate verification against the model surface: many starting poses, one kept (methods/refine.py).
 
 A learned method returns one pose per rotation hypothesis; the right one is often not its first pick but
-lies within ICP's reach. Running Open3D ICP from all of them is slow because every ``registration_icp``
-call rebuilds a KD-tree of the model surface (≈ 4 ms for 15k points, more than its iterations cost).
-Here all H starts are aligned together: one nearest-surface lookup of H·P points per iteration and a
-batched point-to-plane Gauss-Newton step. The lookup is either a voxel table built once per object
-(:class:`~posereg.geometry.surface.SurfaceGrid`, ~0.2 ms per 3072 queries) or the exact KD-tree index of the
-dense surface, also built once (~0.9 ms per 3072 queries; a ``RaycastingScene`` of YCB-V's 15.7k-face
-meshes takes 12–17 ms).
-
-On the `prepare synth` test split (619 instances, the `cpu` DCP-MN, 24 hypotheses; docs/EXPERIMENTS.md)
-ICP at 20 mm from the network's top 3 put 54 % under 10°; a coarse-to-fine schedule from all 24 starts
-ranked by the fraction of scene points within 10 mm of the model, 76–77 %; ranked by their mean distance
-truncated at 10 mm, 79 % (methods/refine.py).
+lies within ICP's reach. Open3D ICP from each would rebuild a KD-tree of the model surface per call (costlier
+than its iterations), so here all H starts are aligned together: one nearest-surface lookup of H·P points per
+iteration and a batched point-to-plane Gauss-Newton step. The lookup is a voxel table built once per object
+(:class:`~posereg.geometry.surface.SurfaceGrid`: fast, approximate) or the exact KD-tree index of the dense
+surface, also built once. Measurements: docs/EXPERIMENTS.md, "Design notes moved from the code".
 """
 
 from __future__ import annotations
@@ -57,18 +50,14 @@ def align_batch(
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
-    ``normals`` (S, 3): unit normals of the surface's samples. One stage per distance (pairs farther than it
-    are dropped), up to ``iterations`` Gauss-Newton steps each (fewer once no pose moves): every scene point
-    is pulled onto the tangent plane of its nearest sample, which lets a face slide along itself, so a box
-    or a can converges in a few steps where point-to-point creeps (on the 260 real YCB-V instances, all 24
-    network hypotheses refined this way put 146 under MSSD < 0.1·d against 113 point-to-point,
-    docs/EXPERIMENTS.md). A start with fewer than 6 pairs in a stage keeps its pose; motions the pairs do
-    not constrain (a single planar face) are damped, not guessed. With ``l1_floor`` (mm; px for the mask)
-    every step reweighs each pair by 1 / max(|residual|, floor): iteratively reweighted least squares for
-    the *sum of absolute* distances, the shape of the ranking cost (methods/refine.py), so a few far pairs
-    (mask-edge pixels, a neighbour's surface) no longer drag the pose as their squares do. With ``pull``
-    (:class:`MaskPull`, which needs the floor) the model's visible samples that fall off the instance mask
-    are also drawn back onto it, weighed as the ranking cost weighs them.
+    ``normals`` (S, 3): unit normals of the surface's samples. One stage per distance (farther pairs dropped),
+    ≤ ``iterations`` Gauss-Newton steps each (fewer once no pose moves): each scene point is pulled onto the
+    tangent plane of its nearest sample, so a face slides along itself and a box or a can converges in a few
+    steps where point-to-point creeps. A start with < 6 pairs in a stage keeps its pose; motions the pairs do
+    not constrain (a single planar face) are damped, not guessed. ``l1_floor`` (mm; px for the mask): a step
+    weighs a pair 1 / max(|residual|, floor), IRLS for the sum of absolute distances (the ranking cost's
+    shape), so a few far pairs (mask-edge pixels, a neighbour) no longer drag the pose. ``pull``
+    (:class:`MaskPull`, needs the floor) also draws visible samples off the mask back on, weighed as ranked.
     """
     if pull is not None and l1_floor is None:
         raise ValueError("the mask pull is weighed as an L1 cost: give l1_floor")
@@ -129,9 +118,7 @@ class Silhouette:
     the object where the camera saw something else (a bottle lying the wrong way along its axis, a box
     rotated so that a side face would show). Projecting the model's camera-facing samples into the view
     can: a sample that lands off the mask, with no observed surface more than ``tau_mm`` in front of it
-    (an occluder), should have been in the mask. On the 260 real YCB-V instances with the `cpu` DCP-MN's
-    24 refined candidates, adding this term to the ranking raised the picks within MSSD < 0.1·diameter from
-    32 to 50 % (docs/EXPERIMENTS.md).
+    (an occluder), should have been in the mask.
     """
 
     def __init__(self, view: View, tau_mm: float, radius_px: float):
@@ -241,21 +228,16 @@ PULL_MAX_PX = 10.0  # samples farther off the mask are not pulled (a wrong pose,
 
 @dataclass
 class MaskPull:
-    """Draws the model's visible samples that land off the instance mask back onto it, inside the
-    point-to-plane alignment (:func:`align_batch`).
+    """Draws the visible model samples that land off the instance mask back onto it, in :func:`align_batch`.
 
-    Depth alone lets a pose drift where the depth and the mask disagree by a few pixels (a face slides
-    along itself, the sensor's edges pull): on the 260 real YCB-V instances, ICP from the GT pose moved the
-    picks' silhouettes enough that a flipped pose ranked first. Each visible sample whose pixel is off the
-    mask (by at most ``max_px``) adds a residual: the camera-frame x, y from its projection to the centre of
-    the nearest mask pixel, at its depth. Like the scene points' distances it is weighed as an L1 cost
-    (iteratively reweighted, pixels below the floor count as the floor), ``weight`` × (scene points kept) /
-    (visible samples) mm per pixel, the ranking cost's own exchange rate, so the alignment lowers what the
-    picks are then ranked by. Aiming at pixel centres draws the silhouette up to a pixel inside the mask's
-    edge (~1 mm at 0.7 m on a clean render); aiming half a pixel short measured 0.02 lower on YCB-V. Pulling
-    the 3 picks, in place of a final depth-only ICP, raised DCP-MN+ICP's AR there from 0.696 to 0.740 and
-    that of ICP from the 24 hypotheses from 0.681 to 0.753; weighing depth and mask as L1 costs then gave
-    +0.008, +0.017 and PPF+ICP +0.024 (docs/EXPERIMENTS.md).
+    Why: depth alone lets a pose drift where depth and mask disagree by a few pixels (a face slides along
+    itself, the sensor's edges pull), until a flipped pose ranks above the drifted right one. Each visible
+    sample off the mask (by at most ``max_px``) adds a residual: the camera-frame x, y from its projection to
+    the centre of the nearest mask pixel, at its depth, weighed as an L1 cost (IRLS, pixels below the floor
+    count as the floor) at ``weight`` × (scene points kept) / (visible samples) mm per pixel, the ranking
+    cost's own exchange rate, so the alignment lowers what the picks are then ranked by. Aiming at pixel
+    centres draws the silhouette up to a pixel inside the mask's edge (~1 mm at 0.7 m). Measurements:
+    docs/EXPERIMENTS.md, "Design notes moved from the code".
     """
 
     silhouette: Silhouette
