@@ -1,42 +1,13 @@
 """A structured-light depth-sensor noise model (Kinect v1 / PrimeSense-like) for rendered depth.
 
-The renderer gives perfect depth; real sensors do not, and a network trained on perfect depth meets
-noise, holes and ragged borders at test time. This module turns a rendered depth image (mm) into one a
-Kinect / PrimeSense user would recognise. Every effect is a pure function of the image (numpy/OpenCV)
-and its parameters; :func:`apply_sensor_noise` chains them in the order a sensor produces them:
-
-1. **Lateral jitter** (:func:`lateral_jitter`): depth samples move sideways by a smooth random
-   displacement field of standard deviation σ_L(θ) = 0.8 + 0.035·θ/(π/2 − θ) px (Nguyen et al. 2012),
-   θ = angle between the surface normal and the viewing ray. Nearest-neighbour resampling, so borders
-   turn ragged without inventing "flying" depths between surfaces.
-2. **Missing pixels**, decided on the geometry before measurement noise:
-
-   - *projector shadow* (:func:`projector_shadow`): the IR projector sits ``baseline_mm`` beside the
-     camera (75 mm on the Kinect v1); surfaces it cannot see have no depth. A band
-     f·b·(1/z_front − 1/z_back) px wide opens beside each foreground edge (≈ 11 px for an object at
-     0.8 m on a table at 1.0 m), on the left of objects for b > 0;
-   - *edge dropout* (:func:`edge_dropout`): pixels whose 3×3 neighbourhood spans a depth jump larger
-     than max(``edge_jump_mm``, ``edge_jump_rel``·z) are lost with probability ``edge_drop_prob``;
-   - *grazing angles* (:func:`grazing_dropout`): lost with probability rising linearly from 0 at
-     θ = ``grazing_start_deg`` to 1 at ``grazing_end_deg``;
-   - *random holes* (:func:`random_holes`): Poisson(``holes_per_image``) elliptic blobs with semi-axes
-     in ``hole_radius_px`` (absorbing, specular or dark patches);
-   - *range*: depth outside ``z_range_mm`` (PrimeSense near limit 0.35 m) is not measured.
-3. **Axial noise** (:func:`axial_sigma_mm`, :func:`add_axial_noise`): Gaussian, the model of
-   C. V. Nguyen, S. Izadi, D. Lovell, "Modeling Kinect Sensor Noise for Improved 3D Reconstruction and
-   Tracking", 3DIMPVT 2012:  σ_z(z, θ) = 1.2 + 1.9·(z − 0.4)² + 0.1/√z · θ²/(π/2 − θ)²  [mm, z in m]
-   (1.28 mm at 0.6 m, 3.1 mm at 1.4 m, for surfaces facing the camera).
-4. **Disparity quantisation** (:func:`quantise_disparity`): the sensor measures disparity
-   d = f·b/z in steps of ``disparity_step_px`` (1/8 px), so depth comes in steps
-   Δz ≈ z²·step/(f·b) — 1.0 mm at 0.6 m, 2.9 mm at 1 m, 5.7 mm at 1.4 m (Khoshelham & Elberink 2012
-   report ≈ 7 cm at 5 m, which this reproduces). The PNG then stores whole millimetres.
-
-Finally :func:`misalign_mask` shifts a visible-mask by up to ``mask_shift_px`` and erodes or dilates
-it by up to ``mask_morph_px``, as hand/annotated masks of real datasets sit a few pixels off the depth
-edges. It is for ``mask_visib/`` only; ``mask/`` stays the exact silhouette of the GT pose.
-
-Pixel convention: pixel (u, v) is centred at image coordinates (u, v), as for K in BOP/OpenCV and in
-the renderer; so is the viewing ray used for θ here. Lengths in mm, angles in radians unless named ``_deg``.
+Why: the renderer gives perfect depth, and a network trained on it meets noise, holes and ragged borders at
+test time. :func:`apply_sensor_noise` turns rendered depth (H, W) mm into sensor-like depth, the effects in
+the order a sensor produces them: lateral jitter; missing pixels decided on the geometry before measurement
+noise (projector shadow, edge dropout, grazing angles, random holes, range); axial noise (Nguyen, Izadi,
+Lovell, 3DIMPVT 2012); disparity quantisation. :func:`misalign_mask` is for ``mask_visib/`` only (``mask/``
+stays exact). Each effect is a pure function of the image and its parameters, its formula in its docstring
+(all in one table: docs/SYNTH.md, "Depth-sensor model"). Pixel (u, v) is centred at image coordinates (u, v),
+as K in BOP/OpenCV, and so is the viewing ray for θ. Lengths mm, angles radians unless named ``_deg``.
 """
 
 from __future__ import annotations
@@ -120,7 +91,8 @@ def lateral_jitter(
     """Resample depth (H, W) and θ (H, W) along a smooth random displacement field (nearest neighbour).
 
     Field: white noise blurred with a Gaussian of σ = ``corr_px`` and renormalised to unit std, then
-    scaled per pixel by σ_L(θ) = 0.8 + 0.035·θ/(π/2 − θ) px (Nguyen et al. 2012) × ``scale``.
+    scaled per pixel by σ_L(θ) = 0.8 + 0.035·θ/(π/2 − θ) px (Nguyen et al. 2012) × ``scale``. Nearest
+    neighbour, so borders turn ragged without inventing "flying" depths between surfaces.
     """
     H, W = depth.shape
     th = np.clip(theta, 0.0, np.radians(85.0))
@@ -155,7 +127,11 @@ def add_axial_noise(
 def quantise_disparity(
     depth: np.ndarray, fx: float, baseline_mm: float = 75.0, step_px: float = 0.125
 ) -> np.ndarray:
-    """Round the disparity d = fx·b/z to multiples of ``step_px`` and convert back: (H, W) mm."""
+    """Round the disparity d = fx·b/z to multiples of ``step_px`` and convert back: (H, W) mm.
+
+    The sensor measures disparity in sub-pixel steps (Kinect: 1/8 px), so depth comes in steps
+    Δz ≈ z²·step/(f·b) that grow with the square of the distance.
+    """
     fb = fx * abs(baseline_mm)
     d = np.where(depth > 0, fb / np.maximum(depth, 1e-3), 0.0)
     dq = np.round(d / step_px) * step_px
@@ -167,7 +143,8 @@ def projector_shadow(depth: np.ndarray, fx: float, baseline_mm: float = 75.0) ->
 
     With the projector at +b on the x axis, camera column u of a point at depth z sees projector column
     u_p = u − f·b/z. A point is shadowed when a pixel to its right reaches a projector column ≤ its own
-    (something in front along the projector ray): a right-to-left running minimum per row.
+    (something in front along the projector ray): a right-to-left running minimum per row. The band opened
+    beside a foreground edge is f·b·(1/z_front − 1/z_back) px wide, on the left of objects for b > 0.
     """
     H, W = depth.shape
     u = np.arange(W, dtype=np.float64)[None, :]  # (1, W)
@@ -216,7 +193,10 @@ def random_holes(
     rate: float = 4.0,
     radius_px: tuple[float, float] = (2.0, 9.0),
 ) -> np.ndarray:
-    """Poisson(``rate``) filled ellipses, uniform centres, semi-axes uniform in ``radius_px``: (H, W) bool."""
+    """Poisson(``rate``) filled ellipses, uniform centres, semi-axes uniform in ``radius_px``: (H, W) bool.
+
+    They stand for the absorbing, specular or dark patches a structured-light sensor cannot measure.
+    """
     H, W = shape
     img = np.zeros((H, W), np.uint8)
     for _ in range(int(rng.poisson(rate))):
@@ -232,7 +212,10 @@ def random_holes(
 def misalign_mask(
     mask: np.ndarray, rng: np.random.Generator, shift_px: int = 2, morph_px: int = 1
 ) -> np.ndarray:
-    """Shift a mask (H, W) by |dx|, |dy| ≤ ``shift_px``, then erode/dilate by ≤ ``morph_px``: (H, W) bool."""
+    """Shift a mask (H, W) by |dx|, |dy| ≤ ``shift_px``, then erode/dilate by ≤ ``morph_px``: (H, W) bool.
+
+    Annotated masks of real datasets sit a few pixels off the depth edges; this reproduces that.
+    """
     m = np.asarray(mask, dtype=np.uint8)
     H, W = m.shape
     dx, dy = (int(v) for v in rng.integers(-shift_px, shift_px + 1, size=2))

@@ -1,15 +1,11 @@
 """Write a complete synthetic BOP dataset: models, train/test splits, GT, GT info and test targets.
 
-Every image is an independent tabletop: 3–5 of the objects (each at most once) in uniformly random
-rotations resting on a support plane (lowest point 0–5 mm above it; no physics), 1–3 distractor boxes or
-cylinders standing between some objects and the camera so that they occlude, seen from a random elevated
-viewpoint (azimuth uniform, elevation 30–80°, 0.45–1.2 m from the middle of the layout, ±15° roll). Depth
-is ray-cast on the CPU with :class:`~posereg.geometry.render.DepthRenderer`, then passed through the
-sensor model of :mod:`posereg.synth.noise`. ``mask/`` is the exact silhouette of each GT pose (rendered
-alone), ``mask_visib/`` the visible part with the sensor model's border misalignment; the counts in
-``scene_gt_info.json`` describe the exact masks. Each image draws from its own generator seeded by
-(seed, split, scene, image), so results do not depend on the order of generation.
-
+Every image is an independent tabletop (docs/SYNTH.md, "Scenes"): 3–5 objects in random rotations resting on
+a plane, 1–3 occluding distractors, a random elevated camera; depth ray-cast on the CPU
+(:class:`~posereg.geometry.render.DepthRenderer`), then the sensor model of :mod:`posereg.synth.noise`.
+``mask/`` is each GT pose's exact silhouette, ``mask_visib/`` its visible part with the sensor model's
+border misalignment; ``scene_gt_info.json`` counts describe the exact masks. Each image draws from its own
+generator seeded by (seed, split, scene, image), so results do not depend on the order of generation.
 World frame: z up, the plane's top at z = 0. Camera frame: OpenCV (x right, y down, z forward). Units mm.
 """
 
@@ -453,16 +449,14 @@ def generate_dataset(
 ) -> dict:
     """Write a synthetic BOP dataset to ``out`` and return a summary.
 
-    ``models_dir``: a BOP models folder to use instead of ``n_objects`` procedural objects (its
-    models_info.json, symmetries included, is copied; a sibling ``models_eval/`` too when present).
-    ``scenes`` / ``images_per_scene``: one number for every split, or ``{split: n}``. ``noise=None``
-    writes perfect depth and exact masks. ``progress(done, total)`` is called after every image.
-    ``table_top``: objects rest on their stable poses (:func:`stable_rotations`) instead of random rotations;
-    ``visibility`` (lo, hi): the test targets are the instances with lo ≤ visib_fract ≤ hi only (default:
-    BOP's ≥ 0.1); ``obj_ids``: use only these models of ``models_dir``.
-    The dataset is built in a hidden sibling folder and moved into place when complete; an existing,
-    non-empty ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects", "splits": {split:
-    {"scenes", "images", "instances"}}, "targets", "seconds"}``.
+    ``models_dir``: a BOP models folder instead of ``n_objects`` procedural objects (its models_info.json,
+    symmetries included, is copied; a sibling ``models_eval/`` too). ``scenes`` / ``images_per_scene``: one
+    number for every split, or ``{split: n}``. ``noise=None``: perfect depth and exact masks. ``progress(done,
+    total)`` after every image. ``table_top``: objects rest on their stable poses (:func:`stable_rotations`);
+    ``visibility`` (lo, hi): test targets are the instances with lo ≤ visib_fract ≤ hi only (default: BOP's
+    ≥ 0.1); ``obj_ids``: only these models of ``models_dir``. Built in a hidden sibling folder, moved into
+    place when complete; a non-empty ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects",
+    "splits": {split: {"scenes", "images", "instances"}}, "targets", "seconds"}``.
     """
     t0 = time.perf_counter()
     out = Path(out)
