@@ -1,36 +1,14 @@
-"""Training presets: what each one changes, in one table.
+"""Training presets: what each one changes, in one table (``long``'s cosine decays 1e-3 to 5e-5).
 
-==========  =========  ======  ==============  ===  ====  ====  =====  ======  ======  ===============
-preset      points M/N  k      widths          d    ff    sink  iters  batch   lr      rotation range
-==========  =========  ======  ==============  ===  ====  ====  =====  ======  ======  ===============
-paper       1024/768   20      64,64,128,256   512  1024  50    30000  32      1e-3    full (DESIGN §5)
-cpu         192/144    10      32,32,64,64     96   192   20    7000   8       1e-3    30°→70°, balanced NLL
-long        192/144    10      32,32,64,64     96   192   20    14000  8       cosine  30°→70°, balanced NLL
-tiny        64/48      8       16,16,32,32     32   64    20    40     4       3e-3    30°
-==========  =========  ======  ==============  ===  ====  ====  =====  ======  ======  ===============
+preset  points M/N  k   widths         d    ff    sink  iters  batch  lr      rotation range
+paper   1024/768    20  64,64,128,256  512  1024  50    30000  32     1e-3    full (DESIGN §5)
+cpu     192/144     10  32,32,64,64    96   192   20    7000   8      1e-3    30°→70°, balanced NLL
+long    192/144     10  32,32,64,64    96   192   20    14000  8      cosine  30°→70°, balanced NLL
+tiny    64/48       8   16,16,32,32    32   64    20    40     4      3e-3    30°
 
-``paper`` is the paper's setting (Adam, weight decay 1e-4, batch 32, 30 000 iterations, full-range
-augmentation, the plain NLL); it needs a GPU. ``cpu`` fits a 2-core CPU in ≤ 30 minutes: a fifth of the points
-and of the feature width, 7000 steps, 20 instead of 50 Sinkhorn iterations, a relative-rotation curriculum
-from 30° to 70° over the first 900 steps instead of the full range (full range does not learn in that budget:
-docs/DESIGN.md §5), and the balanced NLL (matched pairs and bins weighted ½ each, ``nll_balance``; the plain
-mean is ~75 % bin terms and taught the network to send everything to the bins). 70° exceeds the 62.8° covering
-radius of the 24-element cube group, so inference over the cube-group hypotheses (``posereg.methods.learned``)
-reaches every rotation. ``long`` is the ``cpu`` network for a 2–3 hour run on pairs rendered on the fly
-(``train --render``): twice the steps, the learning rate decayed from 1e-3 to 5e-5 on a cosine. ``tiny``
-exists for the tests. All presets label GT matches within diameter/15 (docs/DESIGN.md §3; ≈ 40 % of the target
-points are labelled, the mutual-NN check being the binding limit). Throughput measured on this machine (2
-cores, forward + backward + Adam, data loading and validation included): tiny ≈ 166 samples per CPU-second;
-cpu ≈ 37–40 samples/s with 2 threads (26 with one), i.e. 24–26 min for its 7000 steps (``--norm batch``: 46,
-21 min); paper ≈ 0.5 (batch 2), i.e. ≈ 540 CPU-hours for its 30k × 32 samples. What the ``cpu`` budget buys on
-the 300 held-out full-rotation instances of the stand-alone synthetic pairs (bench/synth_pairs.py,
-train_synth.py, eval_synth.py; docs/EXPERIMENTS.md): the 24 hypotheses + ICP (``register --hypotheses 24
---icp``, with the earlier ICP from the network's pick alone) put 78 % under 10° (median 0.56°), the network
-alone over the hypotheses 42 % (median 11.5°), with 23.4 predicted / 15.1 true matches per pair; trained the
-same way, ``--norm batch`` gives 27 %, 7 % and 12.1 / 3.0. 1500 steps (the benchmark's budget for its networks
-other than DCP-MN/DCP-BN) give 35 %. On the harder test split of a ``posereg prepare synth`` dataset (several
-objects, occluders, sensor noise) the 7000 steps give 83.4 % after ICP's verification of all 24 hypotheses
-(methods/refine.py), ``--norm batch`` 65.9 %.
+``paper``: the paper's setting (Adam, weight decay 1e-4, plain NLL), needs a GPU; ``cpu``: fits a 2-core CPU
+in ≤ 30 minutes; ``long``: the ``cpu`` network for a 2–3 hour run on pairs rendered on the fly; ``tiny``: the
+tests. Why each differs: the comments at the presets. GT matches within diameter/15 (docs/DESIGN.md §3).
 """
 
 from __future__ import annotations
@@ -43,8 +21,7 @@ from posereg.models.config import IDAM_TYPES, ModelConfig
 
 LOSSES = ("nll", "svd")
 # IDAM's learning rate on the `paper` preset (paper §4.1: 1e-4, batch 32, "until convergence"). The short CPU
-# presets keep their own rate: on the synthetic benchmark cache, after 1500 `cpu` steps at 1e-4 IDAM-MN had a
-# 35° median validation error and 32 % of test instances < 10° (net@24+ICP); at 1e-3, 20° and 63 %.
+# presets keep their own rate: 1e-4 learns too slowly in their budget (docs/EXPERIMENTS.md)
 IDAM_LRS = {"paper": 1e-4}
 
 
@@ -107,6 +84,11 @@ PRESETS_CPU_MODEL = ModelConfig(
     sinkhorn_iters=20,
 )
 
+# `cpu`: a fifth of the paper's points and widths and 20 Sinkhorn iterations, to fit a 2-core CPU; a relative-
+# rotation curriculum from 30° to 70° over 900 steps, as the full range does not learn in that budget; 70°
+# exceeds the 62.8° covering radius of the 24 cube-group rotations, so inference over those hypotheses
+# (methods/learned.py) reaches every rotation. The balanced NLL (pairs and bins ½ each, losses/assignment.py):
+# the plain mean is mostly bin terms and taught the network to send everything to the bins.
 CPU = TrainConfig(
     preset="cpu",
     model=PRESETS_CPU_MODEL,
@@ -131,7 +113,8 @@ PRESETS: dict[str, TrainConfig] = {
         log_every=20,
     ),
     "cpu": CPU,
-    # the cpu network and curriculum for a 2–3 hour run: twice the steps, the rate decayed on a cosine
+    # the cpu network and curriculum for a 2–3 hour run on pairs rendered on the fly (``train --render``):
+    # twice the steps, the rate decayed on a cosine from 1e-3 to 5e-5
     "long": replace(
         CPU,
         preset="long",

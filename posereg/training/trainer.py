@@ -1,21 +1,13 @@
 """The training loop: single process, or DistributedDataParallel when launched by ``torchrun``.
 
-- Data: item g of :class:`~posereg.data.pairs.PairDataset` is the g-th sample ever drawn; step s of rank r
-  uses g = (s·world + r)·B + b. A resumed run (``resume=True``) reloads ``last.pt`` (weights, Adam state,
-  step, best score, skipped-step count, RNG states) and continues the same sample stream, so on CPU with the
-  same seed it ends with the same weights as an uninterrupted run.
-- Validation on a held-out split of the cache rows (never trained on), every ``val_every`` steps and at the
-  end: loss, predicted matches, true matches (within the GT-assignment distance), inlier recall
-  (true predicted / GT-labelled), rotation error; ``best.pt`` keeps the highest accuracy at 10°
-  (ties: lower median rotation error).
-- Fine-tuning (``init``): a new run that starts from another checkpoint's weights (same model config) with
-  a fresh Adam at ``config.lr`` and step 0, e.g. a lower learning rate after a constant-rate run, or real or
-  new-object data after synthetic pre-training. The run records where it started (``init`` in
-  ``summary.json`` and its checkpoints), so a resumed fine-tune still knows.
-- A non-finite loss or gradient skips the step (no update), is counted and reported; checkpoints refuse
-  non-finite weights.
-- Only rank 0 writes: ``last.pt``, ``best.pt``, ``metrics.jsonl`` (one JSON line per log/validation),
-  ``metrics.csv`` (same rows), ``config.json`` and ``summary.json``.
+Item g of :class:`~posereg.data.pairs.PairDataset` is the g-th sample ever drawn; step s of rank r uses
+g = (s·world + r)·B + b, so a resumed run (``resume``: weights, Adam state, step, best score, skipped steps,
+RNG states from ``last.pt``) continues the same stream and, on CPU with the same seed, ends with the same
+weights. Validation on held-out cache rows every ``val_every`` steps and at the end (loss, predicted and true
+matches, inlier recall = true predicted / GT-labelled, rotation error); ``best.pt`` keeps the best accuracy
+at 10° (ties: lower median error). ``init`` fine-tunes (a lower rate after a constant-rate run, real data
+after synthetic): its weights, a fresh Adam at ``config.lr``, step 0, recorded in ``summary.json``. A
+non-finite loss or gradient skips (and counts) the step. Only rank 0 writes checkpoints, metrics, summaries.
 """
 
 from __future__ import annotations
