@@ -1,7 +1,7 @@
 """Ground-truth assignment for the NLL loss (docs/DESIGN.md §3): after moving the source by the GT pose, a
 source and a target point are matched when they are mutual nearest neighbours closer than a threshold; every
-other point goes to its bin. The threshold must exceed the point spacing (the prototype collapsed to all-bins
-at 0.75·diameter/60; diameter/15 labelled ≈ 38 % of the target points), so it is given relative to the object
+other point goes to its bin. The threshold must exceed the point spacing (a tighter one labels few pairs
+and the network collapses to sending everything to the bins), so it is given relative to the object
 diameter by the training preset.
 """
 

@@ -1,15 +1,12 @@
-"""Training augmentation (docs/DESIGN.md §2) and the limited-range variant used by the CPU curriculum.
+"""Training augmentation (docs/DESIGN.md §5) and the limited-range variant used by the CPU curriculum.
 
-Both rotate the source about the model origin and the target about its centroid, and update the GT pose
-so that target ≈ R' source + t' still holds:  source' = A x,  target' = B (y − c) + c  ⇒
-R' = B R Aᵀ,  t' = B (t − c) + c.
-
-- ``max_rotation_deg >= 180``: the official recipe, A and B independent Euler-zyx rotations with each angle
-  uniform in [0, π/2]; with the data's own GT rotation the relative rotation covers the full range.
-- ``max_rotation_deg < 180``: A uniform on SO(3) (every source orientation is seen) and B chosen so that the
-  relative rotation R' is a random rotation of angle ≤ ``max_rotation_deg``. A network trained this way
-  covers SO(3) at test time through rotation hypotheses of the source (cube group: every rotation is within
-  62.8° of one of its 24 elements; see :mod:`posereg.methods.learned`).
+Both rotate the source about the model origin and the target about its centroid c, and update the GT pose
+so that target ≈ R' source + t' still holds: source' = A x, target' = B (y − c) + c ⇒ R' = B R Aᵀ,
+t' = B (t − c) + c. ``max_rotation_deg >= 180``: the official recipe, A and B independent Euler-zyx
+rotations, each angle uniform in [0, π/2] (with the data's own GT rotation the relative rotation covers the
+full range). ``max_rotation_deg < 180``: A uniform on SO(3) (every source orientation is seen), B such that
+R' is a random rotation of angle ≤ ``max_rotation_deg``; such a network covers SO(3) at test time through
+the 24 cube-group hypotheses (every rotation is within 62.8° of one; :mod:`posereg.methods.learned`).
 """
 
 from __future__ import annotations

@@ -1,15 +1,12 @@
 """Build the sample cache of one BOP split: (source pool, target cloud, GT pose, ids, diameter) per instance.
 
 One *instance* is one GT entry of one image (its ``mask_visib`` PNG). Test splits use the targets of
-``test_targets_bop19.json`` when there is one (only the listed objects, all their GT instances in the listed
-images); other splits use every GT instance, minus the docs/DESIGN.md §5 skip rules when ``train_filter`` is
-on (``px_count_valid < 2000`` or ``visib_fract < 0.5``). An instance that cannot be used (unknown obj_id,
-missing or unreadable mask, empty mask, too few valid depth points, unreadable depth) becomes a
-:class:`SkippedInstance` with its reason: nothing is dropped silently and one bad file never stops the run.
-
-Every instance draws its target cloud with its own RNG seeded by ``(seed, scene_id, im_id, gt_index)`` and
-every object its source pool with one seeded by ``(seed, obj_id)``, so the cache does not depend on
-``workers``.
+``test_targets_bop19.json`` when there is one (the listed objects, all their GT instances in the listed
+images); other splits every GT instance, minus the docs/DESIGN.md §5 skip rules when ``train_filter`` is on.
+An unusable instance (unknown obj_id, missing, unreadable or empty mask, too few valid depth points,
+unreadable depth) becomes a :class:`SkippedInstance` with its reason: nothing is dropped silently and one
+bad file never stops the run. Target clouds are seeded by ``(seed, scene_id, im_id, gt_index)``, source
+pools by ``(seed, obj_id)``, so the cache does not depend on ``workers``.
 """
 
 from __future__ import annotations

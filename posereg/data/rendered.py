@@ -1,15 +1,12 @@
 """Training pairs rendered on the fly: every item is a new view, never drawn from a fixed cache.
 
 Item ``g`` of :class:`RenderedPairs` draws everything from ``np.random.default_rng([seed, stream, g])``: an
-object (procedural object ``i`` is itself a function of (seed, i), or one of the given BOP models), a
-tabletop with 1–2 neighbours and 1–3 occluders, a camera (focal length, distance, elevation, roll), an
-Open3D ray cast of a crop around the object at the resolution its ``n_target`` points need, the sensor noise
-model, a misaligned visible mask, and then the test protocol's target cloud and GT assignment. Training is
-reproducible per (seed, step), independent of ``--workers``, and a resumed run continues the same stream.
-
-The relative rotation of the pair is limited by turning the *source* (the target keeps its real camera
-view): source' = A x with A = Δᵀ R, so that the pair's GT rotation is Δ, |Δ| ≤ the curriculum's angle.
-Units: rendering in mm, items in metres (what the networks see), as :class:`~posereg.data.pairs.PairDataset`.
+object (procedural object ``i`` is a function of (seed, i), or a given BOP model), a tabletop with 1–2
+neighbours and 1–3 occluders, a camera, an Open3D ray cast of a crop around the object at the resolution
+its ``n_target`` points need, the sensor noise, a misaligned visible mask, then the test protocol's target
+cloud and GT assignment: reproducible per (seed, step), independent of ``--workers``, resumable. The relative
+rotation is limited by turning the *source* (the target keeps its real camera view): source' = A x with
+A = Δᵀ R, so the pair's GT rotation is Δ, |Δ| ≤ the curriculum's angle. Rendering in mm, items in metres.
 """
 
 from __future__ import annotations
