@@ -75,10 +75,9 @@ class SurfaceGrid:
     """Nearest model-surface sample of query points by table lookup: a voxel grid over the samples' box
     grown by ``margin_mm``, each cell holding the sample nearest its centre (exact search, once).
 
-    A lookup costs a few array operations instead of a KD-tree descent (~0.2 vs ~0.9 ms for 24 × 128
-    queries on a YCB-V model), which pays for the many small steps of the coarse stage (methods/verify.py).
-    The returned distance is the exact one to the looked-up sample, so it overestimates the true nearest
-    distance by at most the cell diagonal (mean 0.25 mm, max ≈ 4.5 mm on YCB-V models at 2^18 cells).
+    A lookup costs a few array operations instead of a KD-tree descent, which pays for the many small steps
+    of the coarse stage (methods/verify.py). The returned distance is the exact one to the looked-up
+    sample, so it overestimates the true nearest distance by at most the cell diagonal.
     Points outside the grid are farther than ``margin_mm`` from every sample: distance ∞, no correspondence.
     """
 

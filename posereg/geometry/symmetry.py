@@ -1,17 +1,13 @@
 """Symmetries of a mesh found from its surface: continuous axes and discrete rotations, as BOP annotates.
 
 A rigid motion S (about the surface centroid c: S x = R (x − c) + c) is a symmetry when every one of
-``n_samples`` area-weighted surface samples, moved by S, lies within ``tolerance`` × diameter of the mesh
-surface (exact point-to-triangle distances, Open3D ``RaycastingScene``). Candidate axes: the surface's
-principal axes of inertia, its dominant face-normal directions and their cross products (a cube's inertia
-is isotropic, so its principal axes are arbitrary; its face normals are not). About each axis it tries a
-continuous symmetry (several incommensurate angles must all pass), else n-fold rotations (n = 2…12).
-The discrete set is closed under composition (e.g. a cube's 3-fold diagonal turns follow from its 4-fold
-ones), and rotations that a continuous axis already covers are dropped, as in BOP's files: a cylinder is
-one continuous axis plus one 180° flip.
-
-Output, as BOP's models_info.json: ``symmetries_continuous`` [{"axis": [3], "offset": [3] mm}] and
-``symmetries_discrete`` [row-major 4×4 with t in mm].
+``n_samples`` area-weighted surface samples, moved by S, lies within ``tolerance`` × diameter of the surface
+(exact point-to-triangle distances, Open3D ``RaycastingScene``). Candidate axes: principal axes of inertia,
+dominant face-normal directions and their cross products (a cube's inertia is isotropic, its face normals
+are not). About each axis: a continuous symmetry (several incommensurate angles must all pass), else n-fold
+rotations (n = 2…12). The discrete set is closed under composition, minus the rotations a continuous axis
+covers, as in BOP's files (a cylinder: one continuous axis plus one 180° flip). Output, as models_info.json:
+``symmetries_continuous`` [{"axis": [3], "offset": [3] mm}], ``symmetries_discrete`` [row-major 4×4, t mm].
 """
 
 from __future__ import annotations
@@ -28,7 +24,7 @@ TOLERANCE = 0.02  # × diameter: the largest distance off the surface a symmetry
 _CONTINUOUS_ANGLES = (23.0, 61.0, 97.0, 151.0)  # degrees, no common divisor with the n-fold steps
 _MAX_FOLD = 12
 # share of samples that may land on an opposite-facing face: walls thinner than the tolerance and edges put
-# a few there under a true symmetry (the YCB-V bowl: 1–5 %), a thin shell turned over many (bowl: 24 %)
+# a few there under a true symmetry, a thin shell turned over puts many there
 FLIPPED_MAX = 0.1
 
 
