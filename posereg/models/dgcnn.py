@@ -23,8 +23,8 @@ CHUNK_ELEMS = 1 << 22  # gathered edge terms per inference chunk (16 MB of float
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
     """x: (B, C, N) → indices of the k nearest points of every point, itself included: (B, N, k).
 
-    3-D points on the CPU go through Open3D's exact kNN search (a spatial index: ~5× faster than ``topk`` on
-    the (N, N) distances at 1024 points, and exact distances instead of the expanded inner products);
+    3-D points on the CPU go through Open3D's exact kNN search (a spatial index: faster than ``topk`` on
+    the (N, N) distances, and exact distances instead of the expanded inner products);
     anything else (feature space, CUDA) through ``topk``. Neighbour order is irrelevant to the callers.
     """
     if x.device.type == "cpu" and x.shape[1] == 3:
@@ -44,7 +44,7 @@ def _knn_open3d(x: torch.Tensor, k: int) -> torch.Tensor:
     A cloud congruent to the previous one in the batch (the same points in the same order, moved rigidly:
     the Kabsch fit of one onto the other leaves no residual) reuses its graph, which the distances alone
     determine: a pair's 24 rotation hypotheses share one source graph and one target graph (46 of 48
-    searches saved, ~11 ms of the `cpu` DCP-MN's ~74 per pair).
+    searches saved).
     """
     from posereg._open3d import o3d
 
@@ -136,8 +136,8 @@ def centred_edge_extremes(
     centred first (the neighbour term by its mean over the edges, from neighbour counts), so e − E[e] is
     their sum, the variance is a sum of per-point terms with no cancellation, and max/min over the edges
     need only the gathered neighbour term (adding the centre term commutes with them). ``workspace``: a
-    float buffer of ≥ k·B·N·w elements for the gathered terms; reusing one across layers and pairs is ~3×
-    faster than a fresh 20 MB tensor per call, whose pages are new to the cache (or faulted in from the OS).
+    float buffer of ≥ k·B·N·w elements for the gathered terms; reusing one across layers and pairs is
+    faster than a fresh tensor per call, whose pages are new to the cache (or faulted in from the OS).
     """
     B, _, N = f.shape
     k = idx.shape[-1]
@@ -150,7 +150,7 @@ def centred_edge_extremes(
     count = torch.bincount(flat, minlength=B * N).view(B, N, 1).to(A.dtype)  # (B, N, 1) uses as a neighbour
     a = A - (count * A).sum(1, keepdim=True) / (N * k)  # (B, N, w) neighbour term, centred over the edges
     c = C - C.mean(1, keepdim=True)  # (B, N, w) centre term, centred
-    # (k, B, N, w) centred neighbour term of every edge (index_select: ~2× faster than fancy indexing)
+    # (k, B, N, w) centred neighbour term of every edge (index_select: faster than fancy indexing)
     out = None if workspace is None else workspace[: k * B * N * w].view(k * B * N, w)
     g = torch.index_select(a.reshape(B * N, w), 0, flat, out=out).view(k, B, N, w)
     hi, lo = g.amax(dim=0), g.amin(dim=0)  # (B, N, w) (aminmax is slower here)
@@ -220,9 +220,8 @@ class DGCNN(nn.Module):
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         if self.use_mn and not self.training and not torch.is_grad_enabled():
             # inference in chunks of about CHUNK_ELEMS gathered edge terms: one pair at a time at paper size
-            # (its ~20 MB stay in cache, ~30 % faster than batched), 24 hypotheses together at the `cpu` size
-            # (2.5× faster than one at a time: there dispatch costs more than arithmetic); one gather buffer
-            # serves every layer, cloud and chunk
+            # (its gathered terms stay in cache), 24 hypotheses together at the `cpu` size (there dispatch
+            # costs more than arithmetic); one gather buffer serves every layer, cloud and chunk
             per_pair = (
                 self.k * max(source.shape[1], target.shape[1]) * max(c.nbr.out_channels for c in self.convs)
             )

@@ -1,16 +1,13 @@
 """Batched Open3D FPFH features for the IDAM(FPFH) network: (B, N, 3) metre clouds → (B, 33, N) descriptors.
 
-IDAM(FPFH) replaces the learned extractor by Open3D's FPFH (Rusu et al. 2009), computed per cloud on the CPU
-and moved back to the input's device; no gradient flows through it (it has no parameters).
-
-- Normals: Open3D's PCA normals over a hybrid radius/kNN neighbourhood have an arbitrary sign, and FPFH's
-  Darboux-frame angles change with it. Both clouds orient them away from their own centroid (outwards for a
-  model and for a partial view, whose centroid lies behind the seen surface), which is rotation-invariant:
-  the training augmentation rotates the target about its centroid, so "towards the camera" would not be.
-- Scale: FPFH is three 11-bin angle histograms whose totals depend on the implementation (Open3D 0.20: 200
-  each, point's own SPFH + the weighted neighbours'); each is divided by its total, so the features lie in
-  [0, 1] like the unit-direction channels they are concatenated with in IDAM.
-- Radii are in metres (the network's unit) and are model options (``ModelConfig.fpfh_radius_*``).
+Open3D's FPFH (Rusu et al. 2009) replaces the learned extractor: computed per cloud on the CPU, moved back to
+the input's device, no parameters and no gradient. Normals: Open3D's PCA normals (hybrid radius/kNN) have an
+arbitrary sign that FPFH's Darboux-frame angles follow, so both clouds orient them away from their own
+centroid (outwards for a model and for a partial view, whose centroid lies behind the seen surface), which is
+rotation-invariant (the augmentation rotates the target about its centroid: "towards the camera" would not
+be). Scale: each of the three 11-bin angle histograms is divided by its total (implementation-dependent;
+Open3D 0.20: 200), so the features lie in [0, 1] like the unit-direction channels IDAM concatenates them
+with. Radii are in metres (the network's unit), model options (``ModelConfig.fpfh_radius_*``).
 """
 
 from __future__ import annotations

@@ -1,22 +1,13 @@
 """IDAM-MN and IDAM(FPFH): IDAM (Li et al., ECCV 2020) with Match Normalization in its learned extractor.
 
-    features Θ(X), Θ(Y)  ──► significance head ──► hard elimination: K = M/6 keypoints per cloud
-      (DGCNN + MN, or FPFH)     (P → 64 → 32 → 1)     (training: half GT-matched sources, half the rest;
-                                                        test: the top significance scores)
-    for each of ``iters`` iterations (own weights each):
-      pair features [f_x^i, f_y^j, ‖x_i − y_j‖, (x_i − y_j)/‖x_i − y_j‖]  (2P + 4 channels, K × L map)
-        ──► similarity CNN ──► score map S (K, L)        ──► match of row i: arg-max_j S_ij
-                           └─► max over j ──► weight logit w_i ──► soft elimination: σ(w) below the median
-                                                                   zeroed, the rest normalised to sum 1
-      ──► weighted Kabsch (no gradient: IDAM stops it through the SVD) ──► move the source keypoints
-
-The first 1×1 convolution of the similarity CNN acts on the concatenation above; being linear it equals
-W_x f_x^i + W_y f_y^j + W_g [d, u], so it is computed from per-point projections broadcast over the map and
-the (2P + 4, K, L) tensor is never built (with P = 512 it would be the largest tensor of the network).
-
-The iterations start from the centroid-aligned pose (R = I, t = ȳ − x̄): the distance and direction channels
-then measure residual offsets rather than the ~0.8 m from the model origin to the camera-frame target.
-Inputs and outputs in metres; the uniform inference API is :meth:`IDAMNet.predict` → :class:`Prediction`.
+Features Θ(X), Θ(Y) (DGCNN + MN, or FPFH) → significance head (P → 64 → 32 → 1) → hard elimination to K = M/6
+keypoints per cloud (training: half GT-matched sources, half the rest; test: the top scores). ``iters``
+iterations, own weights each: pair features [f_x^i, f_y^j, ‖x_i − y_j‖, (x_i − y_j)/‖x_i − y_j‖] (2P + 4
+channels, K × L) → similarity CNN → scores S (K, L) (row i matches arg-max_j S_ij) and, max over j, weight
+logits w → soft elimination (σ(w) below the median zeroed, the rest sum to 1) → weighted Kabsch (no gradient,
+as IDAM) → source keypoints moved. The CNN's first 1×1 conv is linear (W_x f_x^i + W_y f_y^j + W_g [d, u]):
+per-point projections are broadcast, the (2P + 4, K, L) tensor (the largest) is never built. The iterations
+start centroid-aligned (R = I, t = ȳ − x̄), so the channels see residual offsets. Metres in and out.
 """
 
 from __future__ import annotations

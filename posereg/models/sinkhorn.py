@@ -54,17 +54,14 @@ def _potentials_no_grad(
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The autograd path's iterations, for inference: Z (B, M+1, N+1), start u (B, M+1), v (B, N+1) → u, v.
 
-    The same fixed-point sequence, in the exp domain with log-domain absorption (Schmitzer 2019): the
-    kernel K = exp(Z + u + v) is built once and each iteration is two matrix-vector products (a = μ / K b,
-    b = ν / Kᵀa) instead of two ``logsumexp`` passes over the map (~6× faster at paper size). exp(Z) alone
-    would underflow (what made an exp-domain trainer go NaN, docs/DESIGN.md §3), so the potentials stay in
-    the log domain: whenever a scaling vector leaves [e^-30, e^30] (or hits 0 or ∞), that half-step is
-    redone exactly by ``logsumexp``, absorbed into u or v, and K rebuilt. Terms lost to float32 underflow
-    are then ≥ 20 orders of magnitude below their sums. A chunk that keeps needing absorptions (the huge,
-    non-converging scores of untrained weights) finishes in the log domain (:func:`_log_iterations`), so
-    the worst case costs what the log domain does. Pairs run in chunks of about ``CHUNK_ELEMS`` map entries:
-    one pair at a time at paper size (its 3 MB map stays in cache), 24 hypotheses together at the ``cpu``
-    size (per-pair calls would cost more in dispatch than in arithmetic).
+    The same fixed-point sequence in the exp domain with log-domain absorption (Schmitzer 2019): K = exp(Z +
+    u + v) is built once and each iteration is two matrix-vector products (a = μ / K b, b = ν / Kᵀa), not two
+    ``logsumexp`` passes over the map. exp(Z) alone would underflow (docs/DESIGN.md §3: log domain), so when a
+    scaling vector leaves [e^-30, e^30] (or hits 0 or ∞) that half-step is redone by ``logsumexp``, absorbed
+    into u or v, and K rebuilt; terms lost to float32 underflow are then ≥ 20 orders of magnitude below their
+    sums. A chunk that keeps needing absorptions (untrained weights) finishes in the log domain
+    (:func:`_log_iterations`). Chunks of about ``CHUNK_ELEMS`` map entries: one pair at paper size (its map
+    stays in cache), 24 hypotheses together at the ``cpu`` size (dispatch would cost more than arithmetic).
     """
     n = max(1, CHUNK_ELEMS // (Z.shape[1] * Z.shape[2]))
     if len(Z) > n:
@@ -105,7 +102,7 @@ def _potentials_no_grad(
 def _kernel(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
     """exp(Z + u + v): (B, M+1, N+1), (B, M+1), (B, N+1) → (B, M+1, N+1), what would underflow set to 0.
 
-    Arguments are clamped first because ``exp`` of values below float32 underflow takes a ~40× slower path on
+    Arguments are clamped first because ``exp`` of values below float32 underflow takes a far slower path on
     this CPU; the clamped entries (≤ e^-87) are then zeroed, so the kernel carries no spurious mass.
     """
     K = (Z + u[:, :, None] + v[:, None, :]).clamp_min_(-87.0).exp_()
@@ -127,7 +124,7 @@ def _log_iterations(
     """Log-domain iterations without autograd: Z (B, M+1, N+1), start v (B, N+1) → u, v.
 
     ``torch.logsumexp`` is slow here for two reasons, both avoided without changing the result: ``exp``
-    of arguments below float32 underflow (≈ −87) takes a ~40× slower path on this CPU, so the shifted values
+    of arguments below float32 underflow (≈ −87) takes a far slower path on this CPU, so the shifted values
     are clamped at ``EXP_FLOOR`` first (those terms are ≥ 35 orders of magnitude below the sum); and each of
     its steps allocates a fresh (B, M+1, N+1) tensor, so one buffer is reused in place.
     """

@@ -18,8 +18,7 @@ class Attention(nn.Module):
     """Multi-head attention, parameter-compatible with ``nn.MultiheadAttention`` (same names and init).
 
     Written on ``F.scaled_dot_product_attention`` because PyTorch's module takes a slow copy-heavy path for
-    cross-attention in bfloat16 on CPU (~2 s at paper size, against ~6 ms here), which the inference fast path
-    (:mod:`posereg.models.precision`) needs.
+    cross-attention in bfloat16 on CPU, which the inference fast path (:mod:`posereg.models.precision`) needs.
     """
 
     def __init__(self, d: int, heads: int):
