@@ -4,9 +4,9 @@ A split's recall is Σ tp / Σ n over its images (metrics/recall.py), so resampl
 and recomputing the recalls gives the spread one would see on another draw of images like these. Images,
 not instances, are resampled: the instances of one image share its view, lighting and occluders, and
 their errors go together. Two methods scored on the same images are compared *paired* (the same resampled
-images for both), which cancels what the images have in common: on 52 YCB-V instances a 0.035 difference
-in AR can sit inside the noise of either AR alone and still be told apart paired, or not (BENCHMARKS.md).
-Percentile intervals, as a benchmark table needs, not a hypothesis test.
+images for both), which cancels what the images have in common: a difference inside the noise of either
+AR alone can still be told apart paired. Percentile intervals, as a benchmark table needs, not a
+hypothesis test. The draw of each instance's cloud is a variance this does not see (docs/EXPERIMENTS.md).
 """
 
 from __future__ import annotations
@@ -23,7 +23,7 @@ from posereg.metrics.recall import ImageCounts
 if TYPE_CHECKING:
     from posereg.metrics.evaluate import Scores
 
-DRAWS = 2000  # resamples: the interval's ends move by < 0.005 AR between seeds at this count
+DRAWS = 2000  # resamples: enough that the interval's ends barely move between seeds
 LEVEL = 0.95
 
 
