@@ -1,15 +1,11 @@
 """posereg: 6D object pose from depth + mask by learned point cloud registration with Match Normalization.
 
-The public API, importable from the top level (loaded lazily, so ``import posereg`` stays cheap)::
-
-    from posereg import BopDataset, make_method, estimate_pose, export_dataset, evaluate
-
+The public API, importable from the top level (loaded lazily, so ``import posereg`` stays cheap):
 - :class:`~posereg.bop.BopDataset`: a BOP dataset root (models, splits, GT, cameras).
 - :func:`~posereg.methods.registry.make_method`: a registration method by name (``dcp-mn``, ``idam-mn``,
   ``idam-fpfh``, ``icp``, ``fgr``, ``ransac``, ``ppf``; ``+icp`` refines), or a checkpoint path.
-- :func:`~posereg.pipeline.estimate_pose`: depth + mask + K + model → pose.
-- :func:`~posereg.pipeline.export_dataset`: every target of a split → BOP results CSV.
-- :func:`~posereg.metrics.evaluate`: BOP19 VSD / MSSD / MSPD / AR and the paper's extras.
+- :func:`~posereg.pipeline.estimate_pose` (depth + mask + K + model → pose), ``export_dataset`` (every
+  target of a split → BOP results CSV); :func:`~posereg.metrics.evaluate`: BOP19 scores and the extras.
 - :func:`~posereg.synth.generate_dataset`, :func:`~posereg.data.prepare.build_cache`,
   :func:`~posereg.training.trainer.train`: the synthetic data set, the sample cache, training.
 """

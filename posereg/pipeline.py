@@ -392,20 +392,14 @@ def export_dataset(
 ) -> ExportReport:
     """Register every target of ``split`` and write a BOP results CSV; see the module docstring.
 
-    Targets come from ``targets_path`` or ROOT/test_targets_bop19.json (``all_instances``: every GT
-    instance). Each target registers up to inst_count GT instances of its object, each with its own
-    mask_visib. The per-image time is the sum of its instances' stage times. ``progress(done,
-    total)`` is called after each image; ``on_result(instance, result)`` after each registration
-    (benchmarks count matches against GT with it).
-
-    Beside the CSV, RESULTS.csv.json records what made it (dataset, split, method, seed, cloud
-    parameters and ``provenance``: options, checkpoint hash) and which targets are done; ``resume``
-    skips those targets and refuses a CSV made by another run. A lock file held while writing makes a
-    second export to the same CSV fail at once; temp files a killed run left are removed.
-
-    detections: a BOP detections JSON (default detections / segmentations) whose masks stand for the GT
-    masks: every detection of a target's object at or above ``min_score`` is estimated (score: the
-    detector's times the fit's, :func:`combined_score`), and a target with none is a reported failure.
+    Targets: ``targets_path`` or ROOT/test_targets_bop19.json (``all_instances``: every GT instance); each
+    registers up to inst_count GT instances of its object, each with its own mask_visib. An image's time is
+    the sum of its instances' stage times. ``progress(done, total)`` after each image, ``on_result(instance,
+    result)`` after each registration (benchmarks count matches against GT with it). RESULTS.csv.json beside
+    the CSV records what made it (dataset, split, method, seed, cloud parameters, ``provenance``) and which
+    targets are done: ``resume`` skips those and refuses another run's CSV; a lock fails a second writer at
+    once. ``detections``: a BOP detections JSON whose masks stand for the GT masks (each detection of the
+    object at or above ``min_score``, scored by :func:`combined_score`); a target with none is a failure.
     """
     out_csv = Path(out_csv)
     if workers < 1 or batch_size < 1:
