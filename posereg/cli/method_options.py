@@ -47,8 +47,8 @@ ICPKeep = Annotated[
     int | None,
     typer.Option(
         "--icp-keep",
-        help=f"With --icp: refine the K best coarse fits on every scene point (default {KEEP}). 6 cost "
-        "~10 ms more per instance and moved AR by +0.01 to +0.03 on real YCB-V, -0.01 to -0.02 on synthetic.",
+        help=f"With --icp: refine the K best coarse fits on every scene point (default {KEEP}; more cost "
+        "time per instance and did not help on every data set).",
     ),
 ]
 Hypotheses = Annotated[
