@@ -1,20 +1,13 @@
 """Speed: median ms per instance of ransac+icp vs the learned method (+ ICP), same instances, same run.
 
-Both run through :func:`posereg.pipeline.export_dataset` on the same BOP targets (same target clouds:
-seeded per instance), so every stage is timed the way ``bop-export`` reports it: cloud, features /
-register (RANSAC) or network (DCP-MN, batched), icp. Each method runs twice and the second pass is
-reported (the first builds per-object caches: model surfaces, FPFH, source clouds). Wall ms per
-instance (the whole export divided by its instances) is printed too, as a check on the stage sums.
-
-Without ``--checkpoint`` the learned method is the paper-size DCP-MN (1024/768 points, k 20, d 512)
-with random weights: timing only, its poses are meaningless.
-
-``--rounds N`` (N > 1): after the cache-building pass of each method, N timed passes of each, alternating
-(A B, B A, A B, ...), so that a slow spell of this shared machine falls on both methods alike rather than on
-whichever ran then; each method's number is the median over its passes, the ratio the median of the per-round
-ratios. ``--max-images N``: N evenly spaced images of the split (all their instances with ``--all``).
-
     .venv/bin/python bench/bench_speed.py [--root ../shared/data/lmo-real/lmo] [--checkpoint RUN/best.pt]
+
+Both run through :func:`posereg.pipeline.export_dataset` on the same targets and clouds, so every stage is
+timed as ``bop-export`` reports it; a first pass builds the per-object caches and is not reported; wall ms
+per instance checks the stage sums. Without ``--checkpoint``: the paper-size DCP-MN with random weights
+(timing only). ``--rounds N``: N timed passes of each, alternating (A B, B A, ...), so a slow spell of a
+shared machine falls on both alike; medians over passes, the ratio the median of per-round ratios.
+``--max-images N``: N evenly spaced images of the split (all their instances with ``--all``).
 """
 
 from __future__ import annotations

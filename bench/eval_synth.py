@@ -2,16 +2,12 @@
 
     python bench/eval_synth.py --cache work/synth_cache --ckpt work/runs/cpu-mn/best.pt work/runs/x/best.pt
 
-For each checkpoint, per test instance:
-- ``net@1``: one pass, no rotation hypotheses;
-- ``net@24``: the 24 cube-group hypotheses in one batch, the highest-fitness one kept (LearnedMethod)
-- ``net@24+icp``: that pose refined by Open3D point-to-point ICP, 20 mm (posereg.methods.refine.Refined);
-- ``net@24→icp``: ICP from each of the 24 network poses, the best ICP fitness kept (docs/DESIGN.md §5 lever);
-- ``net@24→c2f``: the same, with the baseline's coarse-to-fine ICP (0.25/0.1/0.05 × diameter);
-and, once, the network-free baseline ``icp@24``: coarse-to-fine ICP from the 24 cube rotations at the target
-centroid, best fitness kept. Reports the fraction with rotation error < 10° (and 5°, 20°), and the mean
-predicted matches / true inliers (< 20 mm after the GT pose) of net@24, as in the paper's Table 5.
-Writes a JSON summary next to each checkpoint (eval_synth.json).
+Per checkpoint and test instance: ``net@1`` (no hypotheses), ``net@24`` (the 24 cube-group hypotheses, the
+highest-fitness one kept, as LearnedMethod), ``net@24+icp`` (that pose refined by methods/refine.Refined),
+``net@24→icp`` (Refined from each of the 24 network poses, best fitness kept: docs/DESIGN.md §4),
+``net@24→c2f`` (the same with the baseline's coarse-to-fine ICP, 0.25/0.1/0.05 × diameter); once, the
+network-free ``icp@24`` (that ICP from the 24 cube rotations at the target centroid). Reports recall at
+5/10/20° and net@24's predicted / true (< 20 mm after GT) matches (paper Table 5) to eval_synth.json.
 """
 
 from __future__ import annotations

@@ -2,19 +2,12 @@
 
     python -m bench.run [--quick] [--out BENCHMARKS.md] [--work work/bench] [--reuse]
 
-1. Data: a synthetic BOP dataset rendered from the real objects' models (the 8 LM-O and 21 YCB-V models
-   of ``../shared/data``, merged into one models folder), with a train split (what every network learns
-   from) and a held-out test split (the synthetic table). Without ../shared/data the procedural objects
-   are used and the real tables are skipped.
-2. Training: DCP-MN (the paper's model), its ablations (``--norm batch``: no Match Normalization;
-   ``--loss svd``: DCP's SVD loss), IDAM-MN and IDAM(FPFH), all on the same cache; each ablation pair at one
-   budget (DCP-MN/DCP-BN: ``Mode.main_iterations``; DCP-MN-short/SVD and the IDAMs: ``Mode.iterations``).
-3. Export + evaluate, per test set (real LM-O frame, real YCB-V frames, synthetic test): every method
-   row on the same target clouds; BOP19 VSD/MSSD/MSPD/AR, rotation/translation mAP, ADD, median ms per
-   instance, predicted / true-inlier matches (< 20 mm after the GT pose) for the learned methods.
-   PPF+ICP runs on every table too (0.4 s per YCB-V instance, 4 s per LM-O one: slow, not too slow).
-4. BENCHMARKS.md: the tables, the command, date, commit, machine, and which targets were met. The
-   hand-written reading between the ``<!-- reading -->`` markers of an existing file is kept.
+1. Data: a synthetic BOP dataset (train, held-out test) from ../shared/data's 8 LM-O and 21 YCB-V models
+   (without them: procedural objects, and no real tables).
+2. Training: DCP-MN, its ablations (``--norm batch``, ``--loss svd``; each pair at one budget), the IDAMs.
+3. Per test set (real LM-O, real YCB-V, synthetic): every row on the same target clouds, BOP19 scores, mAP,
+   ADD, median ms, matches for the learned methods; PPF+ICP too (slow, but not too slow to run everywhere).
+4. BENCHMARKS.md: tables, command, date, commit, machine, targets met; its ``<!-- reading -->`` part kept.
 """
 
 from __future__ import annotations
