@@ -6,9 +6,8 @@ cpu     192/144     10  32,32,64,64    96   192   20    7000   8      1e-3    30
 long    192/144     10  32,32,64,64    96   192   20    14000  8      cosine  30°→70°, balanced NLL
 tiny    64/48       8   16,16,32,32    32   64    20    40     4      3e-3    30°
 
-``paper``: the paper's setting (Adam, weight decay 1e-4, plain NLL), needs a GPU; ``cpu``: fits a 2-core CPU
-in ≤ 30 minutes; ``long``: the ``cpu`` network for a 2–3 hour run on pairs rendered on the fly; ``tiny``: the
-tests. Why each differs: the comments at the presets. GT matches within diameter/15 (docs/DESIGN.md §3).
+``paper``: the paper's setting (Adam, weight decay 1e-4, plain NLL; a GPU); ``cpu``: a 2-core CPU in ≤ 30
+min; ``long``: ``cpu`` for 2–3 h on pairs rendered on the fly; ``tiny``: tests. Why: comments at each preset.
 """
 
 from __future__ import annotations
