@@ -4,7 +4,7 @@ Open3D's Linux wheels link against ``libusb-1.0.so.0``, which bare machines lack
 ``libusb-package`` wheel ships that library; loading it globally before ``import open3d``
 satisfies the dynamic linker without a system install.
 
-``o3d`` is a stand-in that imports Open3D (~0.8 s, it pulls in its plotting stack) the first time an
+``o3d`` is a stand-in that imports Open3D (slow: it pulls in its plotting stack) the first time an
 attribute is asked of it, so commands that never touch a point cloud (``--help``, ``evaluate`` without
 VSD renders, reading results) do not pay for it.
 """
