@@ -10,7 +10,7 @@ import torch.nn.functional as F
 from posereg.data.assignment import gt_assignment
 from posereg.geometry.transforms import random_rotation
 from posereg.models.config import ModelConfig
-from posereg.models.dcp import Prediction, build_model
+from posereg.models.dcp import build_model
 from posereg.models.idam import (
     IDAMNet,
     SimilarityCNN,
@@ -21,6 +21,7 @@ from posereg.models.idam import (
     soft_elimination,
     training_keypoints,
 )
+from posereg.models.prediction import Prediction
 
 TINY = dict(n_source=60, n_target=48, k=8, widths=(16, 16, 32, 32), emb_dims=32, heads=2, ff_dims=64)
 

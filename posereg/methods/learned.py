@@ -47,9 +47,9 @@ from posereg.methods.base import (
     hypothesis_rotations,
     hypothesis_starts,
 )
+from posereg.models.checkpoint import ASSIGN_RATIO, load_checkpoint
 from posereg.models.device import resolve_device
 from posereg.models.precision import resolve_precision, set_inference_precision
-from posereg.training.checkpoint import load_checkpoint
 from posereg.units import M_PER_MM, MM_PER_M
 
 
@@ -128,7 +128,7 @@ class LearnedMethod(RegistrationMethod):
         if threads is not None and threads < 1:
             raise PoseregError(f"threads must be ≥ 1, got {threads}")
         self.threads = threads if self.device.type == "cpu" else None  # intra-op threads of CPU forwards
-        self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", 1.0 / 15.0))
+        self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", ASSIGN_RATIO))
         self._sources: dict[tuple[int, bytes], np.ndarray] = {}
         self._keys: dict[int, tuple[ObjectModel, tuple[int, bytes]]] = {}  # id(model) → (model, key)
 

@@ -7,7 +7,6 @@ network invariant to where each cloud sits and to their common scale, so neither
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -15,18 +14,9 @@ from torch import nn
 from posereg.models.config import IDAM_TYPES, ModelConfig
 from posereg.models.dgcnn import DGCNN
 from posereg.models.kabsch import weighted_kabsch
+from posereg.models.prediction import Prediction
 from posereg.models.sinkhorn import log_sinkhorn, log_softmax_matcher
 from posereg.models.transformer import Transformer
-
-
-@dataclass
-class Prediction:
-    """The uniform inference output of every registration network (metres)."""
-
-    R: torch.Tensor  # (B, 3, 3) source→target rotation
-    t: torch.Tensor  # (B, 3) translation, metres
-    matches: list[torch.Tensor]  # B × (K_b, 2) long [source index, target index]
-    confidence: torch.Tensor  # (B,) mean kept match probability over all target points, in [0, 1]
 
 
 def matches_from_log_assignment(
@@ -102,7 +92,7 @@ def build_model(config: ModelConfig) -> nn.Module:
     if config.model == "dcp-mn":
         return DCPNet(config)
     if config.model in IDAM_TYPES:
-        from posereg.models.idam import IDAMNet  # lazy: idam imports Prediction from this module
+        from posereg.models.idam import IDAMNet  # lazy: IDAM(FPFH) loads Open3D
 
         return IDAMNet(config)
     raise ValueError(f"no network for model type {config.model!r}")

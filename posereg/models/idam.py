@@ -28,10 +28,10 @@ import torch.nn.functional as F
 from torch import nn
 
 from posereg.models.config import ModelConfig
-from posereg.models.dcp import Prediction
 from posereg.models.dgcnn import DGCNN, make_norm
 from posereg.models.fpfh import FPFH_DIMS, fpfh_features
 from posereg.models.kabsch import weighted_kabsch
+from posereg.models.prediction import Prediction
 
 KEYPOINT_DIVISOR = 6  # hard elimination keeps M / 6 points (IDAM)
 SIM_WIDTH = 32  # similarity-CNN width (IDAM)

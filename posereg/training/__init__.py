@@ -14,9 +14,9 @@ _WHERE = {
     "make_config": "posereg.training.presets",
     "TrainResult": "posereg.training.trainer",
     "train": "posereg.training.trainer",
-    "load_checkpoint": "posereg.training.checkpoint",
-    "read_checkpoint": "posereg.training.checkpoint",
-    "save_checkpoint": "posereg.training.checkpoint",
+    "load_checkpoint": "posereg.models.checkpoint",
+    "read_checkpoint": "posereg.models.checkpoint",
+    "save_checkpoint": "posereg.models.checkpoint",
 }
 
 __all__ = sorted(_WHERE)

@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass, replace
 
 from posereg.data.augment import RotationSchedule
 from posereg.errors import PoseregError
+from posereg.models.checkpoint import ASSIGN_RATIO
 from posereg.models.config import IDAM_TYPES, ModelConfig
 
 LOSSES = ("nll", "svd")
@@ -60,7 +61,7 @@ class TrainConfig:
     weight_decay: float = 1e-4
     loss: str = "nll"  # "nll" on the assignment map (paper) | "svd" (DCP's, ablation)
     nll_balance: float | None = None  # None: the paper's NLL; b: pairs weighted b, bins 1 − b (losses.py)
-    assign_ratio: float = 1.0 / 15.0  # GT match threshold as a fraction of the object diameter
+    assign_ratio: float = ASSIGN_RATIO  # GT match threshold as a fraction of the object diameter
     rotation: RotationSchedule = RotationSchedule()
     lr_schedule: str = "constant"  # "constant" | "cosine" (from lr down to lr · lr_final at the last step)
     lr_final: float = 0.05
