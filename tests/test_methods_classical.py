@@ -17,7 +17,7 @@ from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg, transform
 from posereg.methods.base import RegistrationMethod, RegistrationResult
 from posereg.methods.fgr import FGRMethod
-from posereg.methods.fpfh import FPFHParams
+from posereg.methods.global_features import FPFHParams
 from posereg.methods.icp import ICPMethod
 from posereg.methods.ransac import RANSACMethod
 from posereg.methods.refine import KEEP, Refined

@@ -9,7 +9,7 @@ import numpy as np
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.fpfh import FPFHParams, ModelFeatureCache, scene_features
+from posereg.methods.global_features import FPFHParams, ModelFeatureCache, scene_features
 from posereg.methods.ransac import result_of
 
 _REG = o3d.pipelines.registration

@@ -16,7 +16,7 @@ from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.surface import invert, model_key, surface_cloud
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.fpfh import FPFHParams, scene_features
+from posereg.methods.global_features import FPFHParams, scene_features
 
 PPF_MISSING = "ppf needs opencv-contrib-python-headless: pip install 'posereg[ppf]'"
 

@@ -15,7 +15,7 @@ from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.geometry.surface import invert
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.fpfh import Featured, FPFHParams, ModelFeatureCache, scene_features
+from posereg.methods.global_features import Featured, FPFHParams, ModelFeatureCache, scene_features
 
 _REG = o3d.pipelines.registration
 
