@@ -57,6 +57,25 @@ def hypothesis_starts(rotations: np.ndarray, centre: np.ndarray, at: np.ndarray)
     return starts
 
 
+def placed_starts(
+    rotations: np.ndarray,
+    model_centre: np.ndarray,
+    target: np.ndarray,
+    diameter: float,
+    rel: float = FRONT_OFFSET_REL,
+) -> np.ndarray:
+    """Where every method starts from rotation hypotheses (H, 3, 3) without an init: the model turned by
+    each about ``model_centre`` (3,) (model frame, mm) and that point put :func:`centre_behind` the target
+    (N, 3) → model→camera poses (H, 4, 4).
+
+    ``model_centre`` is the centroid of the model points the method itself works with, which the caller
+    names: a learned method's source cloud (the points the network sees), ``icp``'s dense surface samples
+    (what it aligns to). Both estimate the surface's centroid but are drawn differently, so they differ by a
+    fraction of a millimetre; each method keeps its own so that its poses do not change.
+    """
+    return hypothesis_starts(rotations, model_centre, centre_behind(target, diameter, rel))
+
+
 @dataclass(frozen=True)
 class View:
     """The depth image a target cloud was cut from. The cloud holds only the mask's pixels; the view lets a

@@ -26,9 +26,8 @@ from posereg.methods.base import (
     RegistrationMethod,
     RegistrationResult,
     View,
-    centre_behind,
     hypothesis_rotations,
-    hypothesis_starts,
+    placed_starts,
 )
 from posereg.methods.verify import align_batch, surface_fitness
 
@@ -70,14 +69,23 @@ def run_icp(
     return invert(T), kept
 
 
+def surface_centroid(surface: o3d.geometry.PointCloud) -> np.ndarray:
+    """(3,) model frame, mm: the centroid of the dense surface samples ICP aligns to, where its starts turn
+    the model about and put :func:`~posereg.methods.base.centre_behind` the target."""
+    return np.asarray(surface.points).mean(0)
+
+
 def centroid_init(
-    model: ObjectModel, surface: o3d.geometry.PointCloud, target: np.ndarray, depth_offset_rel: float = 0.2
+    model: ObjectModel,
+    surface: o3d.geometry.PointCloud,
+    target: np.ndarray,
+    depth_offset_rel: float = FRONT_OFFSET_REL,
 ) -> np.ndarray:
     """Identity rotation; the model centroid at :func:`~posereg.methods.base.centre_behind` the target
     centroid (the paper's ICP baseline, corrected for seeing only the front)."""
-    T = np.eye(4)
-    T[:3, 3] = centre_behind(target, model.diameter, depth_offset_rel) - np.asarray(surface.points).mean(0)
-    return T
+    return placed_starts(
+        np.eye(3)[None], surface_centroid(surface), target, model.diameter, depth_offset_rel
+    )[0]
 
 
 class ICPMethod(RegistrationMethod):
@@ -155,9 +163,10 @@ class ICPMethod(RegistrationMethod):
         """Every rotation hypothesis about the model centre, at the centroid init, aligned together."""
 
         t1 = time.perf_counter()
-        init = centroid_init(model, surface, points, self.depth_offset_rel)  # (4, 4) identity rotation
-        centre = np.asarray(surface.points).mean(0)  # (3,) model frame; init puts it at init_t + centre
-        starts = hypothesis_starts(self.rotations, centre, init[:3, 3] + centre)  # (H, 4, 4)
+        centre = surface_centroid(surface)  # (3,) model frame
+        starts = placed_starts(
+            self.rotations, centre, points, model.diameter, self.depth_offset_rel
+        )  # (H, 4, 4)
         normals = np.asarray(surface.normals)  # (S, 3)
         distances = tuple(r * model.diameter for r in STARTS_SCHEDULE_REL)
         grid = self.surfaces.grid(model, max(distances))

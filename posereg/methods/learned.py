@@ -43,9 +43,8 @@ from posereg.methods.base import (
     RegistrationMethod,
     RegistrationResult,
     View,
-    centre_behind,
     hypothesis_rotations,
-    hypothesis_starts,
+    placed_starts,
 )
 from posereg.models.checkpoint import ASSIGN_RATIO, load_checkpoint
 from posereg.models.device import resolve_device
@@ -238,9 +237,10 @@ class LearnedMethod(RegistrationMethod):
             candidates[:n, :3, :3] = [r[1] for r in turned]
             candidates[:n, :3, 3] = [r[2] for r in turned]
             if inits[p] is None:
-                centre = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
-                at = centre_behind(targets[p], models[p].diameter)  # (3,) mm, camera frame
-                candidates[n:] = hypothesis_starts(self.rotations, centre, at)
+                source_centroid = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
+                candidates[n:] = placed_starts(
+                    self.rotations, source_centroid, targets[p], models[p].diameter
+                )
             else:
                 candidates[n:] = np.asarray(inits[p], np.float64)
             matches = (
