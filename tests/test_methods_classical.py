@@ -6,6 +6,8 @@ exactly as for every method (posereg.geometry.clouds.target_cloud), and the meth
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 
@@ -16,12 +18,13 @@ from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg, transform
 from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.config import VerifyConfig
 from posereg.methods.fgr import FGRMethod
 from posereg.methods.global_features import FPFHParams
 from posereg.methods.icp import ICPMethod
 from posereg.methods.ransac import RANSACMethod
-from posereg.methods.refine import KEEP, Refined
-from posereg.methods.registry import METHODS, make_method
+from posereg.methods.refine import Refined
+from posereg.methods.registry import LEARNED, METHODS, make_method
 from posereg.synth.objects import make_object
 
 K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])
@@ -168,7 +171,7 @@ def test_refine_improves_a_perturbed_pose(drill, mode):
     R = euler_zyx(-1.0, 0.5, 0.8)
     Y = view(drill, R)
     T0 = perturbed(R, T_GT, 6.0, 10.0)
-    res = Refined(FixedPose(T0), mode=mode).register(drill, Y)
+    res = Refined(FixedPose(T0), no_view_icp=mode).register(drill, Y)
     rot, trans = errors(res, R)
     assert rot < 1.5 and trans < 3.0, (rot, trans)
     assert res.timings["network"] == 0.5 and res.timings["icp"] > 0.0
@@ -259,11 +262,36 @@ def test_registry_builds_every_classical_method_and_refinement():
     assert isinstance(r, RANSACMethod) and r.seed == 7
     refined = make_method("ransac+icp")
     assert (
-        isinstance(refined, Refined) and isinstance(refined.method, RANSACMethod) and refined.mode == "point"
+        isinstance(refined, Refined)
+        and isinstance(refined.method, RANSACMethod)
+        and refined.no_view_icp == "point"
     )
     assert refined.max_distance_mm == 20.0 and refined.name == "ransac+icp"
     plane = make_method("fgr", icp="plane")
-    assert isinstance(plane, Refined) and plane.mode == "plane" and plane.name == "fgr+icp-plane"
+    assert isinstance(plane, Refined) and plane.no_view_icp == "plane" and plane.name == "fgr+icp-plane"
+
+
+def test_registry_names_are_the_one_list():
+    """The registry's names are the CLI's, and a learned method exists for every network type."""
+    from posereg.cli.method_options import Method
+    from posereg.models.config import MODEL_TYPES
+
+    assert set(LEARNED) == set(MODEL_TYPES)
+    help_text = Method.__metadata__[0].help
+    assert all(f" {name} " in f" {help_text} " for name in METHODS), help_text
+
+
+def test_refinement_reads_its_constants_from_the_config():
+    cfg = VerifyConfig()
+    assert cfg.coarse_distances_mm == (40.0, 20.0) and cfg.rank_cap_mm == 10.0
+    assert cfg.pull_weight == 8.0  # the ranking's rate: silhouette weight 4 × cap 10 mm / radius 5 px
+    assert replace(cfg, silhouette_weight=2.0).pull_weight == 4.0
+    assert replace(cfg, max_distance_mm=10.0).coarse_distances_mm == (20.0, 10.0)
+    refined = Refined(FixedPose(np.eye(4)), config=replace(cfg, keep=5, max_distance_mm=15.0))
+    assert refined.keep == 5 and refined.max_distance_mm == 15.0
+    assert make_method("ransac", icp="point", icp_keep=4).config == replace(cfg, keep=4)
+    with pytest.raises(ValueError, match="keep"):
+        replace(cfg, keep=0)
 
 
 def test_registry_rejects_bad_requests(tmp_path):
@@ -291,7 +319,7 @@ def test_registry_rejects_bad_requests(tmp_path):
         make_method("ransac", icp_candidates=4)
     assert make_method("ransac+icp", icp_keep=6).keep == 6
     assert make_method("ransac", icp="plane", icp_keep=2).keep == 2
-    assert make_method("ransac+icp").keep == KEEP
+    assert make_method("ransac+icp").keep == VerifyConfig().keep
     assert make_method("ransac+icp").candidates == 24  # the base default (PPF: its first 24 pose clusters)
     assert make_method("icp+icp", hypotheses=24).candidates == 24
 

@@ -218,6 +218,24 @@ def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(h
     assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.2
 
 
+def test_the_no_view_icp_runs_only_without_a_view(half_hidden_bar):
+    """``no_view_icp`` (``make_method(icp=...)``) picks the Open3D ICP that ends refinement when no view is
+    known; with one, the mask-aware alignment is the last stage and both settings give the same pose."""
+    model, true, _, view = half_hidden_bar
+    y = target_cloud(view.depth_mm, view.mask, K, model.size, np.random.default_rng(0))
+    start = pose(np.eye(3), true[:3, 3] + [3.0, -2.0, 4.0])
+
+    class Fixed(RegistrationMethod):
+        def register(self, model, target, init=None, view=None):
+            return RegistrationResult(start[:3, :3], start[:3, 3], 0.5)
+
+    point, plane = (Refined(Fixed(), no_view_icp=mode) for mode in ("point", "plane"))
+    a, b = point.register(model, y, None, view), plane.register(model, y, None, view)
+    np.testing.assert_array_equal(a.transformation, b.transformation)
+    a, b = point.register(model, y), plane.register(model, y)
+    assert not np.array_equal(a.transformation, b.transformation)
+
+
 def test_a_view_whose_parts_do_not_fit_is_refused():
     from posereg.errors import PoseregError
 

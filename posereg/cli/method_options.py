@@ -11,35 +11,38 @@ from typing import Annotated
 
 import typer
 
-from posereg.methods.base import KEEP, RegistrationMethod
+from posereg.methods.base import RegistrationMethod
+from posereg.methods.config import VerifyConfig
+from posereg.methods.registry import ICP_SUFFIX, METHODS
 
-Method = Annotated[str, typer.Option("--method", help="dcp-mn | idam-mn | icp | fgr | ransac | ppf [+icp].")]
+VERIFY = VerifyConfig()  # the refinement the help texts describe
+Method = Annotated[
+    str,
+    typer.Option(
+        "--method", help=f"{' | '.join(METHODS)} [{ICP_SUFFIX}], or a checkpoint file (a learned method)."
+    ),
+]
 Checkpoint = Annotated[
     Path | None,
     typer.Option(
         "--checkpoint", help="Learned methods: RUN_DIR/best.pt (default: the shipped dcp-mn weights)."
     ),
 ]
-UseICP = Annotated[
-    bool,
-    typer.Option(
-        "--icp", help="Verify and refine with ICP (point-to-plane to the model and onto the mask, 40→20 mm)."
-    ),
-]
+_ICP_HELP = (
+    "Verify and refine with ICP: the method's candidate poses aligned point-to-plane to the model at "
+    f"{'→'.join(f'{d:g}' for d in VERIFY.coarse_distances_mm)} mm, ranked by their fit to the depth and the "
+    f"mask, the best {VERIFY.keep} aligned to both at {VERIFY.fine_distance_mm:g} mm"
+)
+UseICP = Annotated[bool, typer.Option("--icp", help=f"{_ICP_HELP}.")]
 UseICPByDefault = Annotated[
-    bool,
-    typer.Option(
-        "--icp/--no-icp",
-        help="Verify and refine with ICP (point-to-plane to the model and onto the mask, 40→20 mm); "
-        "--no-icp: the method's own pose.",
-    ),
+    bool, typer.Option("--icp/--no-icp", help=f"{_ICP_HELP}; --no-icp: the method's own pose.")
 ]
 ICPCandidates = Annotated[
     int | None,
     typer.Option(
         "--icp-candidates",
         help="With --icp: align the method's K best-ranked poses coarsely, refine the best "
-        f"{KEEP} with ICP, keep the closest fit (default: a learned method's pose from each rotation "
+        f"{VERIFY.keep} with ICP, keep the closest fit (default: a learned method's pose from each rotation "
         "hypothesis, then the hypotheses: up to 48; icp: its 24 starts; PPF: its first 24 pose clusters).",
     ),
 ]
@@ -47,8 +50,9 @@ ICPKeep = Annotated[
     int | None,
     typer.Option(
         "--icp-keep",
-        help=f"With --icp: refine the K best coarse fits on every scene point (default {KEEP}). 6 cost "
-        "~10 ms more per instance and moved AR by +0.01 to +0.03 on real YCB-V, -0.01 to -0.02 on synthetic.",
+        help="With --icp: refine the K best coarse fits on every scene point "
+        f"(default {VERIFY.keep}). 6 cost ~10 ms more per instance and moved AR by +0.01 to +0.03 on real "
+        "YCB-V, -0.01 to -0.02 on synthetic.",
     ),
 ]
 Hypotheses = Annotated[
@@ -104,7 +108,8 @@ class MethodOptions:
         return make_method(
             self.method,
             checkpoint=self.checkpoint,
-            icp="point" if self.icp else None,  # with a mask, the mask-aware alignment is the last stage
+            # 'point' names only the no-view polish: with a mask the mask-aware alignment is the last stage
+            icp="point" if self.icp else None,
             icp_candidates=self.icp_candidates,
             icp_keep=self.icp_keep,
             device=self.device,

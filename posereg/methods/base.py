@@ -19,7 +19,6 @@ from posereg.errors import PoseregError
 from posereg.geometry.transforms import cube_group
 
 HYPOTHESES = (1, 24)  # rotation hypotheses a method may start from
-KEEP = 3  # default coarse poses the +icp stage refines on every scene point (methods/refine.py)
 
 
 def hypothesis_rotations(n: int) -> np.ndarray:

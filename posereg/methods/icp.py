@@ -29,14 +29,10 @@ from posereg.methods.base import (
     hypothesis_rotations,
     placed_starts,
 )
+from posereg.methods.config import VerifyConfig
 from posereg.methods.verify import align_batch, surface_fitness
 
 _REG = o3d.pipelines.registration
-ALIGN_ITERATIONS = 6  # point-to-plane steps per stage of the multi-start form (at most)
-ALIGN_POINTS = 128  # scene points it aligns (all starts together; the ranking uses every point)
-# its distances × diameter: the starts are placed already, so it begins nearer than the single start's
-# (0.25, 0.1, 0.05), which pulled rotated starts into wrong basins (YCB-V +icp AR 0.684 vs 0.690)
-STARTS_SCHEDULE_REL = (0.2, 0.1)
 
 
 def run_icp(
@@ -96,7 +92,9 @@ class ICPMethod(RegistrationMethod):
     rotation about its centre at the centroid init, every start is aligned at once by point-to-plane steps
     (:func:`~posereg.methods.verify.align_batch`, voxel-table lookups) and all 24 poses come back as
     ``candidates``, best fitness first: the rotation hypotheses of the learned methods without a network,
-    what their ``+icp`` rows owe to the hypotheses and the verification alone (BENCHMARKS.md).
+    what their ``+icp`` rows owe to the hypotheses and the verification alone (BENCHMARKS.md). That alignment
+    runs ``verify.coarse_iterations`` steps on ``verify.coarse_points`` scene points at
+    ``verify.starts_scales_rel`` × diameter (:class:`~posereg.methods.config.VerifyConfig`).
     """
 
     name = "icp"
@@ -109,6 +107,7 @@ class ICPMethod(RegistrationMethod):
         depth_offset_rel: float = FRONT_OFFSET_REL,
         surface: SurfaceParams = SurfaceParams(),
         hypotheses: int = 1,
+        verify: VerifyConfig = VerifyConfig(),
     ):
         self.schedule_rel = tuple(schedule_rel)
         self.depth_offset_rel = depth_offset_rel
@@ -117,6 +116,7 @@ class ICPMethod(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
         self.default_candidates = len(self.rotations)
+        self.verify = verify
 
     def register(
         self,
@@ -166,12 +166,15 @@ class ICPMethod(RegistrationMethod):
         centre = surface_centroid(surface)  # (3,) model frame
         starts = placed_starts(
             self.rotations, centre, points, model.diameter, self.depth_offset_rel
-        )  # (H, 4, 4)
+        )  # (H,4,4)
         normals = np.asarray(surface.normals)  # (S, 3)
-        distances = tuple(r * model.diameter for r in STARTS_SCHEDULE_REL)
+        cfg = self.verify
+        distances = tuple(r * model.diameter for r in cfg.starts_scales_rel)
         grid = self.surfaces.grid(model, max(distances))
-        sub = points[np.random.default_rng(0).permutation(len(points))[:ALIGN_POINTS]]  # (≤128, 3)
-        poses = align_batch(grid, normals, sub, starts, distances, ALIGN_ITERATIONS)  # (H, 4, 4)
+        sub = points[np.random.default_rng(0).permutation(len(points))[: cfg.coarse_points]]  # (≤ 128, 3)
+        poses = align_batch(
+            grid, normals, sub, starts, distances, cfg.coarse_iterations, config=cfg
+        )  # (H,4,4)
         fit = surface_fitness(self.surfaces.index(model), points, poses, distances[-1])[0]  # (H,)
         order = np.argsort(-fit, kind="stable")  # best first; ties keep the hypothesis order
         best = poses[order[0]]

@@ -46,6 +46,7 @@ from posereg.methods.base import (
     hypothesis_rotations,
     placed_starts,
 )
+from posereg.methods.config import VerifyConfig
 from posereg.models.checkpoint import ASSIGN_RATIO, load_checkpoint
 from posereg.models.device import resolve_device
 from posereg.models.precision import resolve_precision, set_inference_precision
@@ -90,12 +91,6 @@ def torch_threads(n: int | None) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-# a network pose turned less than this (degrees) from its hypothesis is not verified on its own (unless it is
-# the pose): on the 260 real YCB-V instances its hypothesis, placed behind the centroid, does as well (AR
-# 0.752 vs 0.753 verifying both, subset 0.761 vs 0.762) at 9 ms less verification (docs/EXPERIMENTS.md)
-UNTURNED_DEG = 5.0
-
-
 class LearnedMethod(RegistrationMethod):
     """A checkpoint as a :class:`RegistrationMethod`; batched over pairs × rotation hypotheses."""
 
@@ -108,6 +103,7 @@ class LearnedMethod(RegistrationMethod):
         seed: int = 0,
         threads: int | None = None,
         precision: str = "auto",
+        verify: VerifyConfig = VerifyConfig(),
     ):
         self.device = resolve_device(device)
         self.checkpoint = Path(checkpoint)
@@ -128,6 +124,7 @@ class LearnedMethod(RegistrationMethod):
             raise PoseregError(f"threads must be ≥ 1, got {threads}")
         self.threads = threads if self.device.type == "cpu" else None  # intra-op threads of CPU forwards
         self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", ASSIGN_RATIO))
+        self.unturned_deg = verify.unturned_deg  # a pose turned less from its hypothesis is not a candidate
         self._sources: dict[tuple[int, bytes], np.ndarray] = {}
         self._keys: dict[int, tuple[ObjectModel, tuple[int, bytes]]] = {}  # id(model) → (model, key)
 
@@ -231,7 +228,7 @@ class LearnedMethod(RegistrationMethod):
             # the pose, then the network's other poses that turned their hypothesis (one it left as it was
             # adds only a translation to the hypothesis, verified below), then the hypotheses themselves
             # (placed like icp's starts), or the init
-            turned = [ranked[0]] + [r for r in ranked[1:] if r[4] >= UNTURNED_DEG]
+            turned = [ranked[0]] + [r for r in ranked[1:] if r[4] >= self.unturned_deg]
             n = len(turned)
             candidates = np.tile(np.eye(4), (n + len(ranked), 1, 1))  # (≤ 2H, 4, 4)
             candidates[:n, :3, :3] = [r[1] for r in turned]

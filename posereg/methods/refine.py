@@ -53,55 +53,54 @@ import numpy as np
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceParams, scene_cloud
-from posereg.methods.base import KEEP, RegistrationMethod, RegistrationResult, View
+from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.config import VerifyConfig
 from posereg.methods.icp import run_icp
 from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
-COARSE_POINTS = 128  # scene points the coarse stage aligns (all starts together)
-COARSE_SCALES = (2.0, 1.0)  # coarse stages' distances, × max_distance_mm
-COARSE_ITERATIONS = 6  # point-to-plane steps per coarse stage (at most)
-RANK_POINTS = 256  # scene points that rank the coarse poses (the picks' final ranking uses all of them)
-FINE_SCALES = (1.0, 0.5)  # distances × max_distance_mm: the picks' batched ICP, then Open3D ICP of the best
-FINE_ITERATIONS = 10  # point-to-plane steps of the picks (at most)
-SILHOUETTE_SURFACE = SurfaceParams(n_samples=2000, voxel_rel=1.0 / 200.0)  # what is projected into the view
-SILHOUETTE_RADIUS_PX = 5.0  # off the mask by this much or more: the full penalty
-SILHOUETTE_WEIGHT = 4.0  # the silhouette term's weight against the truncated mean distance (÷ its cap)
-L1_FLOOR = 2.0  # mm (px for the mask): residuals below it weigh as it in the picks' L1 alignment (1–3 tried)
-FREE_SPACE_WEIGHT = (
-    1.0  # the free-space term's weight (Silhouette.free_space; 1, 2, 4 tried, docs/EXPERIMENTS.md)
-)
-FREE_SPACE_INSET_PX = 3.0  # mask pixels this far inside its border only
 
 
 class Refined(RegistrationMethod):
-    """``method`` followed by verification + ICP; timings gain 'icp', matches are the inner method's."""
+    """``method`` followed by verification + ICP; timings gain 'icp', matches are the inner method's.
+
+    ``config``: every constant of the stages (:class:`~posereg.methods.config.VerifyConfig`).
+    ``no_view_icp``: the Open3D ICP ('point'-to-point as the official code, or point-to-'plane' on the mesh
+    normals) that ends refinement when no :class:`View` is given; with a view the mask-aware alignment is the
+    last stage and it does not run. ``candidates``: how many of the method's ranked poses are verified
+    (default its ``default_candidates``).
+    """
 
     def __init__(
         self,
         method: RegistrationMethod,
-        mode: str = "point",
-        max_distance_mm: float = 20.0,
-        max_iterations: int = 30,
+        no_view_icp: str = "point",
+        config: VerifyConfig = VerifyConfig(),
         surface: SurfaceParams = SurfaceParams(),
         candidates: int | None = None,
-        keep: int | None = None,
     ):
-        if mode not in ICP_MODES:
-            raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {mode!r}")
+        if no_view_icp not in ICP_MODES:
+            raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {no_view_icp!r}")
         candidates = method.default_candidates if candidates is None else candidates
-        keep = KEEP if keep is None else keep
-        if candidates < 1 or keep < 1:
-            raise ValueError(f"candidates and keep must be at least 1, got {candidates}, {keep}")
+        if candidates < 1:
+            raise ValueError(f"candidates must be at least 1, got {candidates}")
         self.candidates = int(candidates)
-        self.keep = int(keep)
         self.method = method
-        self.mode = mode
-        self.max_distance_mm = float(max_distance_mm)
-        self.max_iterations = max_iterations
+        self.no_view_icp = no_view_icp
+        self.config = config
         self.surfaces = SurfaceCache(surface)  # every stage's correspondences and the ranking
-        self.silhouette_surfaces = SurfaceCache(SILHOUETTE_SURFACE)  # samples with normals, projected
-        self.name = f"{method.name}+icp" + ("-plane" if mode == "plane" else "")
+        silhouette = SurfaceParams(n_samples=config.silhouette_samples, voxel_rel=config.silhouette_voxel_rel)
+        self.silhouette_surfaces = SurfaceCache(silhouette)  # samples with normals, projected into the view
+        self.name = f"{method.name}+icp" + ("-plane" if no_view_icp == "plane" else "")
+
+    @property
+    def keep(self) -> int:
+        """How many best-ranked coarse poses are refined on every scene point."""
+        return self.config.keep
+
+    @property
+    def max_distance_mm(self) -> float:
+        return self.config.max_distance_mm
 
     def refine(
         self,
@@ -112,38 +111,43 @@ class Refined(RegistrationMethod):
     ) -> RegistrationResult:
         """Coarse alignment of the first ``candidates`` poses, then fine ICP from the best ``keep``."""
         t0 = time.perf_counter()
+        cfg = self.config
         scene, _ = scene_cloud(target)
         points = np.asarray(scene.points)  # (P, 3) distinct target points, camera frame, mm
         starts = coarse.transformation[None]  # (1, 4, 4)
         if coarse.candidates is not None and self.candidates > 1:
             starts = np.concatenate([starts, coarse.candidates[1 : self.candidates]])  # (H, 4, 4)
-            starts = starts[distinct(starts, model.diameter)]  # near-duplicates align alike: once, the first
-        d = self.max_distance_mm
+            starts = starts[self._distinct(starts, model)]  # near-duplicates align alike: once, the first
+        d = cfg.max_distance_mm
         surface = self.surfaces.get(model)
         normals = np.asarray(surface.normals)  # (S, 3) unit normals of the dense samples
-        near, fine = self.surfaces.grid(model, max(COARSE_SCALES) * d), self.surfaces.index(model)
+        coarse_mm = cfg.coarse_distances_mm
+        near, fine = self.surfaces.grid(model, max(coarse_mm)), self.surfaces.index(model)
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         perm = rng.permutation(len(points))
-        sub = points[perm[:COARSE_POINTS]]  # (≤128, 3)
-        coarse_mm = tuple(s * d for s in COARSE_SCALES)
-        aligned = align_batch(near, normals, sub, starts, coarse_mm, COARSE_ITERATIONS)  # (H, 4, 4)
-        sil = None if view is None else Silhouette(view, d, SILHOUETTE_RADIUS_PX)
+        sub = points[perm[: cfg.coarse_points]]  # (≤ coarse_points, 3)
+        aligned = align_batch(near, normals, sub, starts, coarse_mm, cfg.coarse_iterations, None, None, cfg)
+        sil = None if view is None else Silhouette(view, d, cfg.silhouette_radius_px)
         samples = self._silhouette_samples(model) if sil is not None else None
         cost = self._cost(fine, sil, samples)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         if len(aligned) > 1:
-            order = np.argsort(cost(points[perm[:RANK_POINTS]], aligned), kind="stable")  # ties: better start
-            picks = [order[i] for i in distinct(aligned[order], model.diameter)][: self.keep]
-        d_pick, d_final = (s * d for s in FINE_SCALES)
+            ranking = cost(points[perm[: cfg.rank_points]], aligned)  # (H,)
+            order = np.argsort(ranking, kind="stable")  # ties: the better start
+            picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
         pull, floor = None, None
         if sil is not None and samples is not None:  # the mask at the ranking cost's rate, both as L1 costs
-            rate = SILHOUETTE_WEIGHT * (d / 2) / SILHOUETTE_RADIUS_PX  # mm of surface distance per px off
-            pull, floor = MaskPull(sil, *samples, weight=rate), L1_FLOOR
-        refined = align_batch(fine, normals, points, aligned[picks], (d_pick,), FINE_ITERATIONS, pull, floor)
+            pull = MaskPull(sil, *samples, weight=cfg.pull_weight, max_px=cfg.pull_max_px)
+            floor = cfg.l1_floor
+        fine_mm = (cfg.fine_distance_mm,)
+        refined = align_batch(
+            fine, normals, points, aligned[picks], fine_mm, cfg.fine_iterations, pull, floor, cfg
+        )
         # ties keep the better-ranked pick
         T = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
-            T, _ = run_icp(scene, surface, T, (d_final,), self.mode, self.max_iterations)
+            polish = (cfg.polish_distance_mm,)
+            T, _ = run_icp(scene, surface, T, polish, self.no_view_icp, cfg.polish_iterations)
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         if fitness <= 0.0:  # no scene point near the model: a pose, but not one the data supports
             raise PoseregError(f"ICP found no correspondences within {d:.0f} mm of the refined pose")
@@ -158,6 +162,10 @@ class Refined(RegistrationMethod):
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
         )
 
+    def _distinct(self, poses: np.ndarray, model: ObjectModel) -> list[int]:
+        """:func:`~posereg.methods.verify.distinct` at the config's duplicate tolerances."""
+        return distinct(poses, model.diameter, self.config.duplicate_deg, self.config.duplicate_rel)
+
     def _silhouette_samples(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
         """The model's samples (S, 3) and unit normals (S, 3) that are projected into the view."""
         cloud = self.silhouette_surfaces.get(model)
@@ -170,18 +178,19 @@ class Refined(RegistrationMethod):
         samples: tuple[np.ndarray, np.ndarray] | None,
     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
-        truncated at max_distance_mm/2, over that cap, plus SILHOUETTE_WEIGHT × the silhouette excess of
-        the model's ``samples`` (points, normals) when the view is known. The returned function maps scene
-        points (P, 3) and poses (H, 4, 4) → (H,)."""
-        tau = self.max_distance_mm / 2
+        truncated at the config's rank_cap_mm, over that cap, plus silhouette_weight × the silhouette excess
+        and free_space_weight × the free-space term of the model's ``samples`` (points, normals) when the
+        view is known. The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
+        cfg = self.config
+        tau = cfg.rank_cap_mm
         if sil is None or samples is None:
             return lambda pts, poses: surface_fitness(fine, pts, poses, tau)[1] / tau
 
         def cost(pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
             trunc = surface_fitness(fine, pts, poses, tau)[1] / tau  # (H,) in [0, 1]
-            cost = trunc + SILHOUETTE_WEIGHT * sil.excess(*samples, poses)
-            if FREE_SPACE_WEIGHT:
-                cost = cost + FREE_SPACE_WEIGHT * sil.free_space(*samples, poses, FREE_SPACE_INSET_PX)
+            cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses)
+            if cfg.free_space_weight:
+                cost = cost + cfg.free_space_weight * sil.free_space(*samples, poses, cfg.free_space_inset_px)
             return cost
 
         return cost

@@ -6,34 +6,51 @@ The learned method is imported lazily: torch and the network code load only when
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from posereg.errors import PoseregError, input_error
 from posereg.methods.base import RegistrationMethod
-from posereg.methods.refine import ICP_MODES, Refined
-
-CLASSICAL = ("icp", "fgr", "ransac", "ppf")
-LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
-METHODS = (*LEARNED, *CLASSICAL)
-ICP_SUFFIX = "+icp"
+from posereg.methods.config import VerifyConfig
 
 
-def _classical(name: str, seed: int, hypotheses: int | None = None) -> RegistrationMethod:
-    if name == "icp":
-        from posereg.methods.icp import ICPMethod
+def _icp(seed: int, hypotheses: int | None) -> RegistrationMethod:
+    from posereg.methods.icp import ICPMethod
 
-        return ICPMethod(hypotheses=hypotheses or 1)
-    if name == "fgr":
-        from posereg.methods.fgr import FGRMethod
+    return ICPMethod(hypotheses=hypotheses or 1)
 
-        return FGRMethod(seed=seed)
-    if name == "ransac":
-        from posereg.methods.ransac import RANSACMethod
 
-        return RANSACMethod(seed=seed)
+def _fgr(seed: int, hypotheses: int | None) -> RegistrationMethod:
+    from posereg.methods.fgr import FGRMethod
+
+    return FGRMethod(seed=seed)
+
+
+def _ransac(seed: int, hypotheses: int | None) -> RegistrationMethod:
+    from posereg.methods.ransac import RANSACMethod
+
+    return RANSACMethod(seed=seed)
+
+
+def _ppf(seed: int, hypotheses: int | None) -> RegistrationMethod:
     from posereg.methods.ppf import PPFMethod
 
     return PPFMethod()
+
+
+# The method names, which the CLI's help and the validation here read.
+# name → builder (seed, hypotheses; only icp takes hypotheses)
+CLASSICAL: dict[str, Callable[[int, int | None], RegistrationMethod]] = {
+    "icp": _icp,
+    "fgr": _fgr,
+    "ransac": _ransac,
+    "ppf": _ppf,
+}
+# one per network type (posereg.models.config.MODEL_TYPES, which loads torch; a test keeps them equal)
+LEARNED = ("dcp-mn", "idam-mn", "idam-fpfh")
+METHODS = (*LEARNED, *CLASSICAL)
+ICP_SUFFIX = "+icp"
 
 
 def _learned(
@@ -71,17 +88,21 @@ def make_method(
     icp_keep: int | None = None,
     **opts,
 ) -> RegistrationMethod:
-    """A registration method by name (see :data:`METHODS`), optionally ICP-refined.
+    """A registration method by name (see :data:`METHODS`), optionally verified and refined by ICP.
 
-    name: a method name, optionally ending in '+icp' (point-to-point refinement), or the path of a
-    checkpoint file (a learned method). icp: None, 'point' or 'plane'. icp_candidates: how many of the
-    method's ranked poses refinement verifies (:class:`~posereg.methods.refine.Refined`; default: the
-    method's ``default_candidates``, e.g. a learned method's 24 network poses and its 24 hypotheses);
-    icp_keep: how many of them, best-ranked after the coarse alignment, are refined on every scene point
-    (default :data:`~posereg.methods.refine.KEEP`; more buys accuracy for time, docs/EXPERIMENTS.md).
-    opts: learned-method options (hypotheses, batch_size, threads, precision);
-    ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
+    name: a method name, optionally ending in '+icp' (refinement, as ``icp='point'``), or the path of a
+    checkpoint file (a learned method). icp: None (the method's own pose) or refinement
+    (:class:`~posereg.methods.refine.Refined`), naming the Open3D ICP that ends it when no view is given:
+    'point'(-to-point) or (point-to-)'plane'; with a view (every image the pipeline registers) the mask-aware
+    alignment is the last stage and both refine alike. icp_candidates: how many of the method's ranked
+    poses refinement verifies (default: the method's ``default_candidates``, e.g. a learned method's 24
+    network poses and its 24 hypotheses); icp_keep: how many of them, best-ranked after the coarse
+    alignment, are refined on every scene point (default: :class:`~posereg.methods.config.VerifyConfig`'s
+    ``keep``; more buys accuracy for time, docs/EXPERIMENTS.md). opts: learned-method options (hypotheses,
+    batch_size, threads, precision); ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
     """
+    from posereg.methods.refine import ICP_MODES, Refined  # Open3D: only once a method is made
+
     base = name[: -len(ICP_SUFFIX)] if name.endswith(ICP_SUFFIX) else name
     if name.endswith(ICP_SUFFIX):
         icp = icp or "point"
@@ -104,9 +125,12 @@ def make_method(
             )
         if checkpoint is not None:
             raise PoseregError(f"method {base} takes no checkpoint")
-        method = _classical(base, seed, hypotheses)
+        method = CLASSICAL[base](seed, hypotheses)
     elif base.endswith(".pt") or Path(base).is_file():
         method = _learned("checkpoint", base, device, seed, opts)
     else:
         raise PoseregError(f"unknown method {base!r}; choose one of {', '.join(METHODS)} (optionally +icp)")
-    return Refined(method, mode=icp, candidates=icp_candidates, keep=icp_keep) if icp is not None else method
+    if icp is None:
+        return method
+    config = VerifyConfig() if icp_keep is None else replace(VerifyConfig(), keep=icp_keep)
+    return Refined(method, no_view_icp=icp, config=config, candidates=icp_candidates)

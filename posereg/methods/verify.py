@@ -24,6 +24,9 @@ import numpy as np
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
+from posereg.methods.config import VerifyConfig
+
+DEFAULT = VerifyConfig()
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -41,10 +44,6 @@ def surface_fitness(
     return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
 
 
-STEP_DAMPING = 1e-6  # × mean diagonal of each normal matrix: a view of one planar face leaves 3 motions free
-STEP_TOL = (1e-6, 1e-4)  # a stage ends when no pose turns by more (rad) and moves by more (mm) in a step
-
-
 def align_batch(
     surface: SurfaceDistance | SurfaceGrid,
     normals: np.ndarray,
@@ -54,6 +53,7 @@ def align_batch(
     iterations: int,
     pull: MaskPull | None = None,
     l1_floor: float | None = None,
+    config: VerifyConfig = DEFAULT,
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
@@ -62,13 +62,15 @@ def align_batch(
     is pulled onto the tangent plane of its nearest sample, which lets a face slide along itself, so a box
     or a can converges in a few steps where point-to-point creeps (on the 260 real YCB-V instances, all 24
     network hypotheses refined this way put 146 under MSSD < 0.1·d against 113 point-to-point,
-    docs/EXPERIMENTS.md). A start with fewer than 6 pairs in a stage keeps its pose; motions the pairs do
-    not constrain (a single planar face) are damped, not guessed. With ``l1_floor`` (mm; px for the mask)
-    every step reweighs each pair by 1 / max(|residual|, floor): iteratively reweighted least squares for
-    the *sum of absolute* distances, the shape of the ranking cost (methods/refine.py), so a few far pairs
-    (mask-edge pixels, a neighbour's surface) no longer drag the pose as their squares do. With ``pull``
-    (:class:`MaskPull`, which needs the floor) the model's visible samples that fall off the instance mask
-    are also drawn back onto it, weighed as the ranking cost weighs them.
+    docs/EXPERIMENTS.md). A start with fewer than ``config.min_pairs`` pairs in a stage keeps its pose;
+    motions the pairs do not constrain (a single planar face) are damped (``config.step_damping``), not
+    guessed; a stage ends once no pose turns by more than ``config.step_tol_rad`` and moves by more than
+    ``config.step_tol_mm`` in a step. With ``l1_floor`` (mm; px for the mask) every step reweighs each pair
+    by 1 / max(|residual|, floor): iteratively reweighted least squares for the *sum of absolute*
+    distances, the shape of the ranking cost (methods/refine.py), so a few far pairs (mask-edge pixels, a
+    neighbour's surface) no longer drag the pose as their squares do. With ``pull`` (:class:`MaskPull`,
+    which needs the floor) the model's visible samples that fall off the instance mask are also drawn back
+    onto it, weighed as the ranking cost weighs them.
     """
     if pull is not None and l1_floor is None:
         raise ValueError("the mask pull is weighed as an L1 cost: give l1_floor")
@@ -81,7 +83,7 @@ def align_batch(
             idx, d = surface.lookup(q)  # (H, P), (H, P)
             s, n = surface.samples[idx], normals[idx]  # (H, P, 3) nearest samples and their normals
             kept = d < dist  # (H, P)
-            ok = kept.sum(1) >= 6  # (H,)
+            ok = kept.sum(1) >= config.min_pairs  # (H,)
             if not ok.any():
                 break
             # q moved by a small rotation ω and translation v: residual (q − s)·n + ω·(q × n) + v·n
@@ -94,21 +96,23 @@ def align_batch(
             if pull is not None and l1_floor is not None:
                 JtJ, Jtr = pull.normal_equations(poses, kept.sum(1), l1_floor)  # (H, 6, 6), (H, 6)
                 AtA, Atb = AtA + JtJ, Atb + Jtr
-            damp = STEP_DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
+            damp = config.step_damping * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
             x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
             x[~ok] = 0.0
             # q' = dR q + v with q = Rᵀ(p − t)  ⇒  R' = R dRᵀ, t' = t − R' v
             R = poses[:, :3, :3] @ rotvec_to_matrix(x[:, :3]).transpose(0, 2, 1)  # (H, 3, 3)
             poses[:, :3, 3] -= (R @ x[:, 3:, None])[..., 0]
             poses[:, :3, :3] = R
-            if (np.linalg.norm(x[:, :3], axis=1) < STEP_TOL[0]).all() and (
-                np.linalg.norm(x[:, 3:], axis=1) < STEP_TOL[1]
+            if (np.linalg.norm(x[:, :3], axis=1) < config.step_tol_rad).all() and (
+                np.linalg.norm(x[:, 3:], axis=1) < config.step_tol_mm
             ).all():
                 break
     return poses
 
 
-def distinct(poses: np.ndarray, diameter: float, deg: float = 5.0, rel: float = 0.05) -> list[int]:
+def distinct(
+    poses: np.ndarray, diameter: float, deg: float = DEFAULT.duplicate_deg, rel: float = DEFAULT.duplicate_rel
+) -> list[int]:
     """Indices of poses (H, 4, 4), in order, dropping any within ``deg`` and rel·diameter of a kept one."""
     R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
     cos = (np.einsum("iab,jab->ij", R, R) - 1.0) / 2.0  # (H, H) cos of the angle between R_i and R_j
@@ -233,12 +237,6 @@ class Silhouette:
         return q, seen, off, (cu, cv)
 
 
-# the ranking cost's exchange rate (methods/refine.py): SILHOUETTE_WEIGHT 4 × tau 10 mm / radius 5 px, i.e. a
-# visible sample a pixel off the mask weighs 8 × (scene points) / (visible samples) mm of surface distance
-PULL_WEIGHT = 8.0
-PULL_MAX_PX = 10.0  # samples farther off the mask are not pulled (a wrong pose, not a drift)
-
-
 @dataclass
 class MaskPull:
     """Draws the model's visible samples that land off the instance mask back onto it, inside the
@@ -261,8 +259,8 @@ class MaskPull:
     silhouette: Silhouette
     samples: np.ndarray  # (S, 3) model frame
     normals: np.ndarray  # (S, 3) unit
-    weight: float = PULL_WEIGHT
-    max_px: float = PULL_MAX_PX
+    weight: float = DEFAULT.pull_weight  # the ranking cost's exchange rate (VerifyConfig.pull_weight)
+    max_px: float = DEFAULT.pull_max_px
 
     def normal_equations(
         self, poses: np.ndarray, kept: np.ndarray, floor_px: float
