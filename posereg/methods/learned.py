@@ -32,6 +32,7 @@ import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -89,6 +90,27 @@ def torch_threads(n: int | None) -> Iterator[None]:
         yield
     finally:
         torch.set_num_threads(before)
+
+
+class _Pair(NamedTuple):
+    """One (model, target) pair as the network sees it (metres), and the rotations it starts from."""
+
+    source_m: np.ndarray  # (M, 3) the model's source cloud, model frame
+    target_m: np.ndarray  # (N, 3) the target points the network sees, camera frame
+    target_index: np.ndarray  # (N,) their indices into the caller's target
+    tau_m: float  # the fitness's match distance
+    rotations: np.ndarray  # (H, 3, 3) the rotation hypotheses, or the init's rotation (1, 3, 3)
+
+
+class Hypothesis(NamedTuple):
+    """The network's pose from one rotation hypothesis (of the unrotated source, mm)."""
+
+    fitness: float  # fraction of the target within the match distance of the moved source
+    confidence: float  # the network's mean kept match probability
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,) mm
+    matches: torch.Tensor  # (K, 2) long [source index, index into the points the network saw]
+    turn_deg: float  # how far the network turned the hypothesis
 
 
 class LearnedMethod(RegistrationMethod):
@@ -183,81 +205,115 @@ class LearnedMethod(RegistrationMethod):
     ) -> list[RegistrationResult]:
         """The network sees the clouds only; ``views`` are accepted for the uniform interface."""
         inits = list(inits) if inits is not None else [None] * len(models)
-        jobs = []  # (pair, hypothesis rotation)
-        src_m, tgt_m, tgt_idx, tau = [], [], [], []
-        for p, (m, y, init) in enumerate(zip(models, targets, inits, strict=True)):
-            y = np.asarray(y, dtype=np.float64)
-            idx = self._target_indices(len(y))
-            tgt_idx.append(idx)
-            src_m.append(self.source_for(m).astype(np.float64) * M_PER_MM)  # (M, 3)
-            tgt_m.append(y[idx] * M_PER_MM)  # (N, 3)
-            tau.append(self.assign_ratio * m.diameter * M_PER_MM)
-            rots = self.rotations if init is None else np.asarray(init)[None, :3, :3]
-            jobs += [(p, G) for G in rots]
-        results: list[list[tuple]] = [[] for _ in models]  # per pair: (key, R, t, matches) per hypothesis
-        dev, dt = self.device, torch.float32
+        pairs = [self._pair(m, y, init) for m, y, init in zip(models, targets, inits, strict=True)]
+        hypotheses, net_time = self._run_network(pairs)
+        per_pair = net_time / max(len(models), 1)
+        return [
+            self._result(pair, ranked, m, y, init, per_pair)
+            for pair, ranked, m, y, init in zip(pairs, hypotheses, models, targets, inits, strict=True)
+        ]
+
+    def _pair(self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None) -> _Pair:
+        """What the network sees of one (model, target) pair, and the rotations it starts from."""
+        y = np.asarray(target, dtype=np.float64)
+        idx = self._target_indices(len(y))
+        return _Pair(
+            source_m=self.source_for(model).astype(np.float64) * M_PER_MM,
+            target_m=y[idx] * M_PER_MM,
+            target_index=idx,
+            tau_m=self.assign_ratio * model.diameter * M_PER_MM,
+            rotations=self.rotations if init is None else np.asarray(init)[None, :3, :3],
+        )
+
+    def _run_network(self, pairs: Sequence[_Pair]) -> tuple[list[list[Hypothesis]], float]:
+        """Every (pair, rotation) through the network, ``batch_size`` at a time → per pair its hypotheses
+        in rotation order, and the seconds spent in the network."""
+        jobs = [(p, G) for p, pair in enumerate(pairs) for G in pair.rotations]  # (pair, hypothesis rotation)
+        out: list[list[Hypothesis]] = [[] for _ in pairs]
         net_time = 0.0
         for c in range(0, len(jobs), self.batch_size):
             chunk = jobs[c : c + self.batch_size]
-            G = torch.tensor(np.stack([g for _, g in chunk]), dtype=dt, device=dev)  # (B, 3, 3)
-            X = torch.tensor(np.stack([src_m[p] for p, _ in chunk]), dtype=dt, device=dev)  # (B, M, 3)
-            Y = torch.tensor(np.stack([tgt_m[p] for p, _ in chunk]), dtype=dt, device=dev)  # (B, N, 3)
-            tau_b = torch.tensor([tau[p] for p, _ in chunk], dtype=dt, device=dev)  # (B,)
-            Xg = X @ G.transpose(1, 2)  # (B, M, 3) source under each hypothesis
-            t0 = time.perf_counter()
-            with torch.inference_mode(), torch_threads(self.threads):
-                pred = self.model.predict(Xg, Y)
-                net_time += time.perf_counter() - t0
-                fit = fitness(Xg, Y, pred.R, pred.t, tau_b).cpu().numpy()  # (B,)
-            R = (pred.R @ G).cpu().double().numpy()  # (B, 3, 3) pose of the unrotated source
-            t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
-            conf = pred.confidence.cpu().numpy()
-            residual = pred.R.cpu().double().numpy()  # (B, 3, 3) the network's turn of each hypothesis
-            cos = (np.trace(residual, axis1=1, axis2=2) - 1) / 2  # (B,)
-            turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))  # (B,) degrees
-            for b, (p, _) in enumerate(chunk):
-                results[p].append(
-                    ((float(fit[b]), float(conf[b])), R[b], t[b], pred.matches[b], float(turn[b]))
-                )
-        out = []
-        per_pair = net_time / max(len(models), 1)
-        for p, ranked in enumerate(results):
-            ranked.sort(key=lambda r: r[0], reverse=True)  # best (fitness, confidence) first; stable on ties
-            (fit_p, conf_p), R, t, matches, _ = ranked[0]
-            matches = matches.cpu().numpy()
-            # the pose, then the network's other poses that turned their hypothesis (one it left as it was
-            # adds only a translation to the hypothesis, verified below), then the hypotheses themselves
-            # (placed like icp's starts), or the init
-            turned = [ranked[0]] + [r for r in ranked[1:] if r[4] >= self.unturned_deg]
-            n = len(turned)
-            candidates = np.tile(np.eye(4), (n + len(ranked), 1, 1))  # (≤ 2H, 4, 4)
-            candidates[:n, :3, :3] = [r[1] for r in turned]
-            candidates[:n, :3, 3] = [r[2] for r in turned]
-            if inits[p] is None:
-                source_centroid = self.source_for(models[p]).mean(0)  # (3,) mm, model frame
-                candidates[n:] = placed_starts(
-                    self.rotations, source_centroid, targets[p], models[p].diameter
-                )
-            else:
-                candidates[n:] = np.asarray(inits[p], np.float64)
-            matches = (
-                (np.stack([matches[:, 0], tgt_idx[p][matches[:, 1]]], axis=1) if len(matches) else matches)
-                .astype(np.int64)
-                .reshape(-1, 2)
-            )  # (K, 2) [source index, index into the caller's target]
-            source = self.source_for(models[p])
-            target = np.asarray(targets[p], dtype=np.float64)
-            points = np.stack([source[matches[:, 0]], target[matches[:, 1]]], axis=1)  # (K, 2, 3) mm
-            out.append(
-                RegistrationResult(
-                    R=R,
-                    t=t,
-                    score=conf_p,
-                    matches=matches,
-                    match_points=points,
-                    fitness=fit_p,
-                    timings={"network": per_pair},
-                    candidates=candidates,
-                )
-            )
-        return out
+            hypotheses, seconds = self._forward(pairs, chunk)
+            net_time += seconds
+            for (p, _), h in zip(chunk, hypotheses, strict=True):
+                out[p].append(h)
+        return out, net_time
+
+    def _forward(
+        self, pairs: Sequence[_Pair], chunk: Sequence[tuple[int, np.ndarray]]
+    ) -> tuple[list[Hypothesis], float]:
+        """One batched forward pass of (pair index, rotation G) jobs → a :class:`Hypothesis` per job and the
+        network's seconds."""
+        dev, dt = self.device, torch.float32
+        G = torch.tensor(np.stack([g for _, g in chunk]), dtype=dt, device=dev)  # (B, 3, 3)
+        X = torch.tensor(np.stack([pairs[p].source_m for p, _ in chunk]), dtype=dt, device=dev)  # (B, M, 3)
+        Y = torch.tensor(np.stack([pairs[p].target_m for p, _ in chunk]), dtype=dt, device=dev)  # (B, N, 3)
+        tau = torch.tensor([pairs[p].tau_m for p, _ in chunk], dtype=dt, device=dev)  # (B,)
+        Xg = X @ G.transpose(1, 2)  # (B, M, 3) source under each hypothesis
+        t0 = time.perf_counter()
+        with torch.inference_mode(), torch_threads(self.threads):
+            pred = self.model.predict(Xg, Y)
+            seconds = time.perf_counter() - t0
+            fit = fitness(Xg, Y, pred.R, pred.t, tau).cpu().numpy()  # (B,)
+        R = (pred.R @ G).cpu().double().numpy()  # (B, 3, 3) pose of the unrotated source
+        t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
+        conf = pred.confidence.cpu().numpy()
+        residual = pred.R.cpu().double().numpy()  # (B, 3, 3) the network's turn of each hypothesis
+        cos = (np.trace(residual, axis1=1, axis2=2) - 1) / 2  # (B,)
+        turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))  # (B,) degrees
+        hypotheses = [
+            Hypothesis(float(fit[b]), float(conf[b]), R[b], t[b], pred.matches[b], float(turn[b]))
+            for b in range(len(chunk))
+        ]
+        return hypotheses, seconds
+
+    def _candidates(
+        self, ranked: Sequence[Hypothesis], model: ObjectModel, target: np.ndarray, init: np.ndarray | None
+    ) -> np.ndarray:
+        """(≤ 2H, 4, 4): the pose, then the network's other poses that turned their hypothesis (one it left
+        as it was adds only a translation to the hypothesis, verified below), then the hypotheses themselves
+        (placed like icp's starts), or the init."""
+        turned = [ranked[0]] + [h for h in ranked[1:] if h.turn_deg >= self.unturned_deg]
+        n = len(turned)
+        candidates = np.tile(np.eye(4), (n + len(ranked), 1, 1))  # (≤ 2H, 4, 4)
+        candidates[:n, :3, :3] = [h.R for h in turned]
+        candidates[:n, :3, 3] = [h.t for h in turned]
+        if init is None:
+            source_centroid = self.source_for(model).mean(0)  # (3,) mm, model frame
+            candidates[n:] = placed_starts(self.rotations, source_centroid, target, model.diameter)
+        else:
+            candidates[n:] = np.asarray(init, np.float64)
+        return candidates
+
+    def _result(
+        self,
+        pair: _Pair,
+        hypotheses: list[Hypothesis],
+        model: ObjectModel,
+        target: np.ndarray,
+        init: np.ndarray | None,
+        network_s: float,
+    ) -> RegistrationResult:
+        """The best hypothesis by (fitness, confidence) as the pose, its matches in the caller's indices, the
+        others as candidates."""
+        ranked = sorted(hypotheses, key=lambda h: (h.fitness, h.confidence), reverse=True)  # stable on ties
+        best = ranked[0]
+        matches = best.matches.cpu().numpy()
+        matches = (
+            (np.stack([matches[:, 0], pair.target_index[matches[:, 1]]], axis=1) if len(matches) else matches)
+            .astype(np.int64)
+            .reshape(-1, 2)
+        )  # (K, 2) [source index, index into the caller's target]
+        source = self.source_for(model)
+        target = np.asarray(target, dtype=np.float64)
+        points = np.stack([source[matches[:, 0]], target[matches[:, 1]]], axis=1)  # (K, 2, 3) mm
+        return RegistrationResult(
+            R=best.R,
+            t=best.t,
+            score=best.confidence,
+            matches=matches,
+            match_points=points,
+            fitness=best.fitness,
+            timings={"network": network_s},
+            candidates=self._candidates(ranked, model, target, init),
+        )
