@@ -182,6 +182,22 @@ def test_refine_improves_a_perturbed_pose(drill, mode):
     assert np.median(np.linalg.norm(back - gt_back, axis=1)) < 3.0
 
 
+def test_classical_methods_and_refinement_score_their_fitness(drill):
+    """score is the confidence in the pose; every method but a bare network reports its fitness."""
+    R = euler_zyx(-1.0, 0.5, 0.8)
+    Y = view(drill, R)
+    near = perturbed(R, T_GT, 6.0, 10.0)
+    for method, init in (
+        (ICPMethod(), near),
+        (ICPMethod(hypotheses=24), None),
+        (FGRMethod(), None),
+        (RANSACMethod(), None),
+        (Refined(FixedPose(near)), None),
+    ):
+        res = method.register(drill, Y, init)
+        assert res.score == res.fitness and 0.0 < res.score <= 1.0, method.name
+
+
 def test_refine_verifies_ranked_candidates(drill):
     """A method whose best-ranked pose is a flip but whose 2nd candidate is near the truth: ICP from one
     candidate stays at the flip, ICP verifying two recovers the pose (higher ICP fitness wins)."""

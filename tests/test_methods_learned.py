@@ -57,6 +57,21 @@ def test_result_fields_units_and_match_indices(ckpt, obj):
     assert 0.0 <= r.fitness <= 1.0 and "network" in r.timings
 
 
+def test_the_score_is_the_networks_confidence(ckpt, obj, monkeypatch):
+    """A bare learned method scores its pose by the network's confidence; fitness ranks its hypotheses."""
+    lm = LearnedMethod(ckpt, device="cpu", hypotheses=1)
+    y = lm.source_for(obj) + np.array([0.0, 0.0, 900.0])  # its own source, moved: fitness 1 at R = I
+
+    def confident(source, target):
+        B = len(source)
+        R, t = torch.eye(3).expand(B, 3, 3), target.mean(1) - source.mean(1)
+        return Prediction(R, t, [torch.zeros(0, 2, dtype=torch.long)] * B, torch.full((B,), 0.25))
+
+    monkeypatch.setattr(lm.model, "predict", confident)
+    r = lm.register(obj, y)
+    assert r.score == 0.25 and r.fitness == 1.0
+
+
 def test_batched_equals_one_by_one(ckpt, obj):
     lm = LearnedMethod(ckpt, device="cpu", hypotheses=24, batch_size=20)
     rng = np.random.default_rng(2)

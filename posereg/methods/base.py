@@ -11,6 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -93,11 +94,19 @@ class View:
 
 @dataclass
 class RegistrationResult:
-    """Outcome of registering a model to a target cloud."""
+    """Outcome of registering a model to a target cloud.
+
+    ``score`` is the method's confidence in the pose, in [0, 1], higher is better: what a results CSV's
+    score column carries (times the detector's, with detected masks), comparable within one method only.
+    Every method reports its ``fitness`` (:meth:`from_pose`'s default), except a bare learned method, which
+    reports its network's confidence (the mean kept match probability of the chosen hypothesis; fitness,
+    then confidence, is how it ranks its hypotheses). ICP refinement (``+icp``) reports the fitness of the
+    refined pose whatever the inner method.
+    """
 
     R: np.ndarray  # (3, 3) model→camera rotation
     t: np.ndarray  # (3,) model→camera translation, mm
-    score: float  # higher is more confident; comparable within one method
+    score: float  # confidence in [0, 1], higher is better (see above)
     matches: np.ndarray | None = None  # (K, 2) int [source index, target index], if the method matches
     # (K, 2, 3) mm: [source point (model frame), target point (camera frame)] of each match
     match_points: np.ndarray | None = None
@@ -106,6 +115,15 @@ class RegistrationResult:
     # (H, 4, 4) model→camera poses the method also considered, best first by its own ranking (the first is
     # the pose above): e.g. one per rotation hypothesis; refinement may verify several (methods/refine.py)
     candidates: np.ndarray | None = None
+
+    @classmethod
+    def from_pose(
+        cls, T: np.ndarray, fitness: float, score: float | None = None, **fields: Any
+    ) -> RegistrationResult:
+        """The result at the 4×4 model→camera pose ``T`` (R, t copied); ``score`` defaults to ``fitness``."""
+        T = np.asarray(T)
+        score = fitness if score is None else score
+        return cls(R=T[:3, :3].copy(), t=T[:3, 3].copy(), score=score, fitness=fitness, **fields)
 
     @property
     def transformation(self) -> np.ndarray:

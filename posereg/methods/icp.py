@@ -144,13 +144,8 @@ class ICPMethod(RegistrationMethod):
                 "(a wrong --init, K, depth scale or model units?)"
             )
         t2 = time.perf_counter()
-        return RegistrationResult(
-            R=T[:3, :3].copy(),
-            t=T[:3, 3].copy(),
-            score=float(res.fitness),
-            matches=None,
-            fitness=float(res.fitness),
-            timings={"model": t1 - t0, "register": t2 - t1},
+        return RegistrationResult.from_pose(
+            T, float(res.fitness), timings={"model": t1 - t0, "register": t2 - t1}
         )
 
     def _register_starts(
@@ -177,13 +172,9 @@ class ICPMethod(RegistrationMethod):
         )  # (H,4,4)
         fit = surface_fitness(self.surfaces.index(model), points, poses, distances[-1])[0]  # (H,)
         order = np.argsort(-fit, kind="stable")  # best first; ties keep the hypothesis order
-        best = poses[order[0]]
-        return RegistrationResult(
-            R=best[:3, :3].copy(),
-            t=best[:3, 3].copy(),
-            score=float(fit[order[0]]),
-            matches=None,
-            fitness=float(fit[order[0]]),
+        return RegistrationResult.from_pose(
+            poses[order[0]],
+            float(fit[order[0]]),
             timings={"model": model_s, "register": time.perf_counter() - t1},
             candidates=poses[order],
         )

@@ -85,12 +85,9 @@ class PPFMethod(RegistrationMethod):
         T = ranked[0] if ranked else np.eye(4)
         ev = o3d.pipelines.registration.evaluate_registration(scene.pcd, surface, scene.voxel, invert(T))
         t3 = time.perf_counter()
-        return RegistrationResult(
-            R=T[:3, :3].copy(),
-            t=T[:3, 3].copy(),
-            score=float(ev.fitness) if poses else 0.0,
-            matches=None,
-            fitness=float(ev.fitness) if poses else 0.0,
+        return RegistrationResult.from_pose(
+            T,
+            float(ev.fitness) if poses else 0.0,
             timings={"model": t1 - t0, "features": t2 - t1, "register": t3 - t2},
             candidates=np.stack(ranked) if ranked else None,  # (P, 4, 4) clustered poses, most votes first
         )

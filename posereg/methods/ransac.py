@@ -39,14 +39,8 @@ def result_of(
     """Package an Open3D scene→model result as a model→camera :class:`RegistrationResult`."""
     T = invert(np.asarray(T_cam_to_model, np.float64))
     matches, points = matches_of(res, scene, model)
-    return RegistrationResult(
-        R=T[:3, :3].copy(),
-        t=T[:3, 3].copy(),
-        score=float(res.fitness),
-        matches=matches,
-        match_points=points,
-        fitness=float(res.fitness),
-        timings=timings,
+    return RegistrationResult.from_pose(
+        T, float(res.fitness), matches=matches, match_points=points, timings=timings
     )
 
 

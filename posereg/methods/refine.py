@@ -152,13 +152,11 @@ class Refined(RegistrationMethod):
         if fitness <= 0.0:  # no scene point near the model: a pose, but not one the data supports
             raise PoseregError(f"ICP found no correspondences within {d:.0f} mm of the refined pose")
         dt = time.perf_counter() - t0
-        return RegistrationResult(
-            R=T[:3, :3].copy(),
-            t=T[:3, 3].copy(),
-            score=fitness,
+        return RegistrationResult.from_pose(
+            T,
+            fitness,
             matches=coarse.matches,
             match_points=coarse.match_points,
-            fitness=fitness,
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
         )
 
