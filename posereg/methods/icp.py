@@ -79,9 +79,8 @@ def centroid_init(
 ) -> np.ndarray:
     """Identity rotation; the model centroid at :func:`~posereg.methods.base.centre_behind` the target
     centroid (the paper's ICP baseline, corrected for seeing only the front)."""
-    return placed_starts(
-        np.eye(3)[None], surface_centroid(surface), target, model.diameter, depth_offset_rel
-    )[0]
+    identity = np.eye(3)[None]  # (1, 3, 3)
+    return placed_starts(identity, surface_centroid(surface), target, model.diameter, depth_offset_rel)[0]
 
 
 class ICPMethod(RegistrationMethod):
@@ -159,17 +158,14 @@ class ICPMethod(RegistrationMethod):
 
         t1 = time.perf_counter()
         centre = surface_centroid(surface)  # (3,) model frame
-        starts = placed_starts(
-            self.rotations, centre, points, model.diameter, self.depth_offset_rel
-        )  # (H,4,4)
+        # (H, 4, 4): every rotation about the centre, the centre behind the scene points' centroid
+        starts = placed_starts(self.rotations, centre, points, model.diameter, self.depth_offset_rel)
         normals = np.asarray(surface.normals)  # (S, 3)
         cfg = self.verify
         distances = tuple(r * model.diameter for r in cfg.starts_scales_rel)
         grid = self.surfaces.grid(model, max(distances))
         sub = points[np.random.default_rng(0).permutation(len(points))[: cfg.coarse_points]]  # (≤ 128, 3)
-        poses = align_batch(
-            grid, normals, sub, starts, distances, cfg.coarse_iterations, config=cfg
-        )  # (H,4,4)
+        poses = align_batch(grid, normals, sub, starts, distances, cfg.coarse_iterations, config=cfg)
         fit = surface_fitness(self.surfaces.index(model), points, poses, distances[-1])[0]  # (H,)
         order = np.argsort(-fit, kind="stable")  # best first; ties keep the hypothesis order
         return RegistrationResult.from_pose(
