@@ -2,8 +2,8 @@
 
 The public API, importable from the top level (loaded lazily, so ``import posereg`` stays cheap):
 - :class:`~posereg.bop.BopDataset`: a BOP dataset root (models, splits, GT, cameras).
-- :func:`~posereg.methods.registry.make_method`: a registration method by name (``dcp-mn``, ``idam-mn``,
-  ``idam-fpfh``, ``icp``, ``fgr``, ``ransac``, ``ppf``; ``+icp`` refines), or a checkpoint path.
+- :func:`~posereg.methods.registry.make_method`: a registration method by name (one of
+  :data:`~posereg.methods.registry.METHODS`; ``+icp`` refines), or a checkpoint path.
 - :func:`~posereg.pipeline.estimate_pose` (depth + mask + K + model → pose), ``export_dataset`` (every
   target of a split → BOP results CSV); :func:`~posereg.metrics.evaluate`: BOP19 scores and the extras.
 - :func:`~posereg.synth.generate_dataset`, :func:`~posereg.data.prepare.build_cache`,

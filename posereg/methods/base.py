@@ -11,6 +11,7 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -19,7 +20,6 @@ from posereg.errors import PoseregError
 from posereg.geometry.transforms import cube_group
 
 HYPOTHESES = (1, 24)  # rotation hypotheses a method may start from
-KEEP = 3  # default coarse poses the +icp stage refines on every scene point (methods/refine.py)
 
 
 def hypothesis_rotations(n: int) -> np.ndarray:
@@ -55,6 +55,25 @@ def hypothesis_starts(rotations: np.ndarray, centre: np.ndarray, at: np.ndarray)
     return starts
 
 
+def placed_starts(
+    rotations: np.ndarray,
+    model_centre: np.ndarray,
+    target: np.ndarray,
+    diameter: float,
+    rel: float = FRONT_OFFSET_REL,
+) -> np.ndarray:
+    """Where every method starts from rotation hypotheses (H, 3, 3) without an init: the model turned by
+    each about ``model_centre`` (3,) (model frame, mm) and that point put :func:`centre_behind` the target
+    (N, 3) → model→camera poses (H, 4, 4).
+
+    ``model_centre`` is the centroid of the model points the method itself works with, which the caller
+    names: a learned method's source cloud (the points the network sees), ``icp``'s dense surface samples
+    (what it aligns to). Both estimate the surface's centroid but are drawn differently, so they differ by a
+    fraction of a millimetre; each method keeps its own so that its poses do not change.
+    """
+    return hypothesis_starts(rotations, model_centre, centre_behind(target, diameter, rel))
+
+
 @dataclass(frozen=True)
 class View:
     """The depth image a target cloud was cut from. The cloud holds only the mask's pixels; the view lets a
@@ -73,11 +92,19 @@ class View:
 
 @dataclass
 class RegistrationResult:
-    """Outcome of registering a model to a target cloud."""
+    """Outcome of registering a model to a target cloud.
+
+    ``score`` is the method's confidence in the pose, in [0, 1], higher is better: what a results CSV's
+    score column carries (times the detector's, with detected masks), comparable within one method only.
+    Every method reports its ``fitness`` (:meth:`from_pose`'s default), except a bare learned method, which
+    reports its network's confidence (the mean kept match probability of the chosen hypothesis; fitness,
+    then confidence, is how it ranks its hypotheses). ICP refinement (``+icp``) reports the fitness of the
+    refined pose whatever the inner method.
+    """
 
     R: np.ndarray  # (3, 3) model→camera rotation
     t: np.ndarray  # (3,) model→camera translation, mm
-    score: float  # higher is more confident; comparable within one method
+    score: float  # confidence in [0, 1], higher is better (see above)
     matches: np.ndarray | None = None  # (K, 2) int [source index, target index], if the method matches
     # (K, 2, 3) mm: [source point (model frame), target point (camera frame)] of each match
     match_points: np.ndarray | None = None
@@ -86,6 +113,15 @@ class RegistrationResult:
     # (H, 4, 4) model→camera poses the method also considered, best first by its own ranking (the first is
     # the pose above): e.g. one per rotation hypothesis; refinement may verify several (methods/refine.py)
     candidates: np.ndarray | None = None
+
+    @classmethod
+    def from_pose(
+        cls, T: np.ndarray, fitness: float, score: float | None = None, **fields: Any
+    ) -> RegistrationResult:
+        """The result at the 4×4 model→camera pose ``T`` (R, t copied); ``score`` defaults to ``fitness``."""
+        T = np.asarray(T)
+        score = fitness if score is None else score
+        return cls(R=T[:3, :3].copy(), t=T[:3, 3].copy(), score=score, fitness=fitness, **fields)
 
     @property
     def transformation(self) -> np.ndarray:

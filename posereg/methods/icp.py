@@ -26,18 +26,13 @@ from posereg.methods.base import (
     RegistrationMethod,
     RegistrationResult,
     View,
-    centre_behind,
     hypothesis_rotations,
-    hypothesis_starts,
+    placed_starts,
 )
+from posereg.methods.config import VerifyConfig
 from posereg.methods.verify import align_batch, surface_fitness
 
 _REG = o3d.pipelines.registration
-ALIGN_ITERATIONS = 6  # point-to-plane steps per stage of the multi-start form (at most)
-ALIGN_POINTS = 128  # scene points it aligns (all starts together; the ranking uses every point)
-# its distances × diameter: the starts are placed already, so it begins nearer than the single start's
-# (0.25, 0.1, 0.05), which pulled rotated starts into wrong basins
-STARTS_SCHEDULE_REL = (0.2, 0.1)
 
 
 def run_icp(
@@ -70,14 +65,22 @@ def run_icp(
     return invert(T), kept
 
 
+def surface_centroid(surface: o3d.geometry.PointCloud) -> np.ndarray:
+    """(3,) model frame, mm: the centroid of the dense surface samples ICP aligns to, where its starts turn
+    the model about and put :func:`~posereg.methods.base.centre_behind` the target."""
+    return np.asarray(surface.points).mean(0)
+
+
 def centroid_init(
-    model: ObjectModel, surface: o3d.geometry.PointCloud, target: np.ndarray, depth_offset_rel: float = 0.2
+    model: ObjectModel,
+    surface: o3d.geometry.PointCloud,
+    target: np.ndarray,
+    depth_offset_rel: float = FRONT_OFFSET_REL,
 ) -> np.ndarray:
     """Identity rotation; the model centroid at :func:`~posereg.methods.base.centre_behind` the target
     centroid (the paper's ICP baseline, corrected for seeing only the front)."""
-    T = np.eye(4)
-    T[:3, 3] = centre_behind(target, model.diameter, depth_offset_rel) - np.asarray(surface.points).mean(0)
-    return T
+    identity = np.eye(3)[None]  # (1, 3, 3)
+    return placed_starts(identity, surface_centroid(surface), target, model.diameter, depth_offset_rel)[0]
 
 
 class ICPMethod(RegistrationMethod):
@@ -88,7 +91,9 @@ class ICPMethod(RegistrationMethod):
     rotation about its centre at the centroid init, every start is aligned at once by point-to-plane steps
     (:func:`~posereg.methods.verify.align_batch`, voxel-table lookups) and all 24 poses come back as
     ``candidates``, best fitness first: the rotation hypotheses of the learned methods without a network,
-    what their ``+icp`` rows owe to the hypotheses and the verification alone (BENCHMARKS.md).
+    what their ``+icp`` rows owe to the hypotheses and the verification alone (BENCHMARKS.md). That alignment
+    runs ``verify.coarse_iterations`` steps on ``verify.coarse_points`` scene points at
+    ``verify.starts_scales_rel`` × diameter (:class:`~posereg.methods.config.VerifyConfig`).
     """
 
     name = "icp"
@@ -101,6 +106,7 @@ class ICPMethod(RegistrationMethod):
         depth_offset_rel: float = FRONT_OFFSET_REL,
         surface: SurfaceParams = SurfaceParams(),
         hypotheses: int = 1,
+        verify: VerifyConfig = VerifyConfig(),
     ):
         self.schedule_rel = tuple(schedule_rel)
         self.depth_offset_rel = depth_offset_rel
@@ -109,6 +115,7 @@ class ICPMethod(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
         self.default_candidates = len(self.rotations)
+        self.verify = verify
 
     def register(
         self,
@@ -136,13 +143,8 @@ class ICPMethod(RegistrationMethod):
                 "(a wrong --init, K, depth scale or model units?)"
             )
         t2 = time.perf_counter()
-        return RegistrationResult(
-            R=T[:3, :3].copy(),
-            t=T[:3, 3].copy(),
-            score=float(res.fitness),
-            matches=None,
-            fitness=float(res.fitness),
-            timings={"model": t1 - t0, "register": t2 - t1},
+        return RegistrationResult.from_pose(
+            T, float(res.fitness), timings={"model": t1 - t0, "register": t2 - t1}
         )
 
     def _register_starts(
@@ -155,23 +157,20 @@ class ICPMethod(RegistrationMethod):
         """Every rotation hypothesis about the model centre, at the centroid init, aligned together."""
 
         t1 = time.perf_counter()
-        init = centroid_init(model, surface, points, self.depth_offset_rel)  # (4, 4) identity rotation
-        centre = np.asarray(surface.points).mean(0)  # (3,) model frame; init puts it at init_t + centre
-        starts = hypothesis_starts(self.rotations, centre, init[:3, 3] + centre)  # (H, 4, 4)
+        centre = surface_centroid(surface)  # (3,) model frame
+        # (H, 4, 4): every rotation about the centre, the centre behind the scene points' centroid
+        starts = placed_starts(self.rotations, centre, points, model.diameter, self.depth_offset_rel)
         normals = np.asarray(surface.normals)  # (S, 3)
-        distances = tuple(r * model.diameter for r in STARTS_SCHEDULE_REL)
+        cfg = self.verify
+        distances = tuple(r * model.diameter for r in cfg.starts_scales_rel)
         grid = self.surfaces.grid(model, max(distances))
-        sub = points[np.random.default_rng(0).permutation(len(points))[:ALIGN_POINTS]]  # (≤128, 3)
-        poses = align_batch(grid, normals, sub, starts, distances, ALIGN_ITERATIONS)  # (H, 4, 4)
+        sub = points[np.random.default_rng(0).permutation(len(points))[: cfg.coarse_points]]  # (≤ 128, 3)
+        poses = align_batch(grid, normals, sub, starts, distances, cfg.coarse_iterations, config=cfg)
         fit = surface_fitness(self.surfaces.index(model), points, poses, distances[-1])[0]  # (H,)
         order = np.argsort(-fit, kind="stable")  # best first; ties keep the hypothesis order
-        best = poses[order[0]]
-        return RegistrationResult(
-            R=best[:3, :3].copy(),
-            t=best[:3, 3].copy(),
-            score=float(fit[order[0]]),
-            matches=None,
-            fitness=float(fit[order[0]]),
+        return RegistrationResult.from_pose(
+            poses[order[0]],
+            float(fit[order[0]]),
             timings={"model": model_s, "register": time.perf_counter() - t1},
             candidates=poses[order],
         )

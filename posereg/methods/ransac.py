@@ -15,7 +15,7 @@ from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.geometry.surface import invert
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.fpfh import Featured, FPFHParams, ModelFeatureCache, scene_features
+from posereg.methods.global_features import Featured, FPFHParams, ModelFeatureCache, scene_features
 
 _REG = o3d.pipelines.registration
 
@@ -39,14 +39,8 @@ def result_of(
     """Package an Open3D scene→model result as a model→camera :class:`RegistrationResult`."""
     T = invert(np.asarray(T_cam_to_model, np.float64))
     matches, points = matches_of(res, scene, model)
-    return RegistrationResult(
-        R=T[:3, :3].copy(),
-        t=T[:3, 3].copy(),
-        score=float(res.fitness),
-        matches=matches,
-        match_points=points,
-        fitness=float(res.fitness),
-        timings=timings,
+    return RegistrationResult.from_pose(
+        T, float(res.fitness), matches=matches, match_points=points, timings=timings
     )
 
 

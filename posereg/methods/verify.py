@@ -17,6 +17,9 @@ import numpy as np
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
+from posereg.methods.config import VerifyConfig
+
+DEFAULT = VerifyConfig()
 
 
 def to_model_frame(points: np.ndarray, poses: np.ndarray) -> np.ndarray:
@@ -34,10 +37,6 @@ def surface_fitness(
     return (d < tau_mm).mean(1), np.minimum(d, tau_mm).mean(1)
 
 
-STEP_DAMPING = 1e-6  # × mean diagonal of each normal matrix: a view of one planar face leaves 3 motions free
-STEP_TOL = (1e-6, 1e-4)  # a stage ends when no pose turns by more (rad) and moves by more (mm) in a step
-
-
 def align_batch(
     surface: SurfaceDistance | SurfaceGrid,
     normals: np.ndarray,
@@ -47,16 +46,17 @@ def align_batch(
     iterations: int,
     pull: MaskPull | None = None,
     l1_floor: float | None = None,
+    config: VerifyConfig = DEFAULT,
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
     ``normals`` (S, 3): unit normals of the surface's samples. One stage per distance (farther pairs dropped),
-    ≤ ``iterations`` Gauss-Newton steps each (fewer once no pose moves): each scene point is pulled onto the
-    tangent plane of its nearest sample, so a face slides along itself and a box or a can converges in a few
-    steps where point-to-point creeps. A start with < 6 pairs in a stage keeps its pose; motions the pairs do
-    not constrain (a single planar face) are damped, not guessed. ``l1_floor`` (mm; px for the mask): a step
-    weighs a pair 1 / max(|residual|, floor), IRLS for the sum of absolute distances (the ranking cost's
-    shape), so a few far pairs (mask-edge pixels, a neighbour) no longer drag the pose. ``pull``
+    ≤ ``iterations`` Gauss-Newton steps each (fewer once no pose moves by ``config.step_tol_*``): each scene
+    point is pulled onto the tangent plane of its nearest sample, so a face slides along itself and a box or
+    a can converges in a few steps where point-to-point creeps. A start with < ``config.min_pairs`` pairs in a
+    stage keeps its pose; motions the pairs do not constrain (one planar face) are damped, not guessed.
+    ``l1_floor`` (mm; px for the mask): a step weighs a pair 1 / max(|residual|, floor), IRLS for the sum of
+    absolute distances (the ranking cost's shape), so a few far pairs no longer drag the pose. ``pull``
     (:class:`MaskPull`, needs the floor) also draws visible samples off the mask back on, weighed as ranked.
     """
     if pull is not None and l1_floor is None:
@@ -70,7 +70,7 @@ def align_batch(
             idx, d = surface.lookup(q)  # (H, P), (H, P)
             s, n = surface.samples[idx], normals[idx]  # (H, P, 3) nearest samples and their normals
             kept = d < dist  # (H, P)
-            ok = kept.sum(1) >= 6  # (H,)
+            ok = kept.sum(1) >= config.min_pairs  # (H,)
             if not ok.any():
                 break
             # q moved by a small rotation ω and translation v: residual (q − s)·n + ω·(q × n) + v·n
@@ -83,21 +83,23 @@ def align_batch(
             if pull is not None and l1_floor is not None:
                 JtJ, Jtr = pull.normal_equations(poses, kept.sum(1), l1_floor)  # (H, 6, 6), (H, 6)
                 AtA, Atb = AtA + JtJ, Atb + Jtr
-            damp = STEP_DAMPING * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
+            damp = config.step_damping * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
             x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
             x[~ok] = 0.0
             # q' = dR q + v with q = Rᵀ(p − t)  ⇒  R' = R dRᵀ, t' = t − R' v
             R = poses[:, :3, :3] @ rotvec_to_matrix(x[:, :3]).transpose(0, 2, 1)  # (H, 3, 3)
             poses[:, :3, 3] -= (R @ x[:, 3:, None])[..., 0]
             poses[:, :3, :3] = R
-            if (np.linalg.norm(x[:, :3], axis=1) < STEP_TOL[0]).all() and (
-                np.linalg.norm(x[:, 3:], axis=1) < STEP_TOL[1]
+            if (np.linalg.norm(x[:, :3], axis=1) < config.step_tol_rad).all() and (
+                np.linalg.norm(x[:, 3:], axis=1) < config.step_tol_mm
             ).all():
                 break
     return poses
 
 
-def distinct(poses: np.ndarray, diameter: float, deg: float = 5.0, rel: float = 0.05) -> list[int]:
+def distinct(
+    poses: np.ndarray, diameter: float, deg: float = DEFAULT.duplicate_deg, rel: float = DEFAULT.duplicate_rel
+) -> list[int]:
     """Indices of poses (H, 4, 4), in order, dropping any within ``deg`` and rel·diameter of a kept one."""
     R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
     cos = (np.einsum("iab,jab->ij", R, R) - 1.0) / 2.0  # (H, H) cos of the angle between R_i and R_j
@@ -220,12 +222,6 @@ class Silhouette:
         return q, seen, off, (cu, cv)
 
 
-# the ranking cost's exchange rate (methods/refine.py): SILHOUETTE_WEIGHT 4 × tau 10 mm / radius 5 px, i.e. a
-# visible sample a pixel off the mask weighs 8 × (scene points) / (visible samples) mm of surface distance
-PULL_WEIGHT = 8.0
-PULL_MAX_PX = 10.0  # samples farther off the mask are not pulled (a wrong pose, not a drift)
-
-
 @dataclass
 class MaskPull:
     """Draws the visible model samples that land off the instance mask back onto it, in :func:`align_batch`.
@@ -243,8 +239,8 @@ class MaskPull:
     silhouette: Silhouette
     samples: np.ndarray  # (S, 3) model frame
     normals: np.ndarray  # (S, 3) unit
-    weight: float = PULL_WEIGHT
-    max_px: float = PULL_MAX_PX
+    weight: float = DEFAULT.pull_weight  # the ranking cost's exchange rate (VerifyConfig.pull_weight)
+    max_px: float = DEFAULT.pull_max_px
 
     def normal_equations(
         self, poses: np.ndarray, kept: np.ndarray, floor_px: float
