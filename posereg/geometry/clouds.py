@@ -90,13 +90,23 @@ def target_cloud(
     return _downsample_to(pts, params.n_target, params.voxel_mm, rng).astype(np.float32)
 
 
+def sample_mesh(mesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Area-weighted uniform samples (n, 3) on a ``trimesh.Trimesh`` with its unit face normals (n, 3).
+
+    The one place the project samples a mesh surface (source clouds, the verification's surface, symmetry
+    search), so every sampler draws alike for a given seed."""
+    import trimesh
+
+    pts, face_idx = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(pts, np.float64), np.asarray(mesh.face_normals[face_idx], np.float64)
+
+
 def surface_samples(vertices: np.ndarray, faces: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
-    """Area-weighted uniform samples on a triangle mesh (trimesh), deterministic under ``rng``."""
+    """Area-weighted uniform samples (n, 3) on a triangle mesh, deterministic under ``rng``."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False)
-    pts, _ = trimesh.sample.sample_surface(mesh, n, seed=int(rng.integers(2**31 - 1)))
-    return np.asarray(pts, dtype=np.float64)
+    return sample_mesh(mesh, n, int(rng.integers(2**31 - 1)))[0]
 
 
 def source_pool(

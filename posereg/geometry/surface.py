@@ -12,6 +12,7 @@ import numpy as np
 from posereg import diskcache
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
+from posereg.geometry.clouds import sample_mesh
 
 
 @dataclass(frozen=True)
@@ -30,11 +31,7 @@ def model_key(model: ObjectModel) -> tuple:
 
 def sample_surface(model: ObjectModel, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Area-weighted surface samples (n, 3) mm with the mesh's unit face normals (n, 3)."""
-    import trimesh
-
-    mesh = model.trimesh()
-    pts, face_idx = trimesh.sample.sample_surface(mesh, n, seed=seed)
-    return np.asarray(pts, np.float64), np.asarray(mesh.face_normals[face_idx], np.float64)
+    return sample_mesh(model.trimesh(), n, seed)
 
 
 def surface_cloud(model: ObjectModel, voxel_mm: float, n: int, seed: int) -> o3d.geometry.PointCloud:

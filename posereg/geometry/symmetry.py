@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from posereg._open3d import o3d
+from posereg.geometry.clouds import sample_mesh
 from posereg.geometry.transforms import axis_angle, diameter_of, kabsch
 
 TOLERANCE = 0.02  # × diameter: the largest distance off the surface a symmetry may move any sample
@@ -59,10 +60,8 @@ class _Surface:
         mesh = trimesh.Trimesh(vertices, faces, process=False)
         trimesh.repair.fix_normals(mesh)  # consistent winding: scanned meshes mix it, and normals must agree
         vertices, faces = mesh.vertices, mesh.faces
-        pts, fidx = trimesh.sample.sample_surface(mesh, n_samples, seed=seed)
-        self.points = np.asarray(pts, np.float64)  # (S, 3)
+        self.points, self.normals = sample_mesh(mesh, n_samples, seed)  # (S, 3) ×2: outward unit normals
         self.face_normals = np.asarray(mesh.face_normals, np.float64)  # (F, 3)
-        self.normals = self.face_normals[fidx]  # (S, 3) outward unit normals of the samples
         self.face_areas = np.asarray(mesh.area_faces, np.float64)  # (F,)
         tri = np.asarray(vertices, np.float64)[np.asarray(faces)]  # (F, 3, 3)
         area = self.face_areas.sum()

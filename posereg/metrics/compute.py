@@ -17,7 +17,7 @@ import numpy as np
 
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
-from posereg.metrics import errors as E
+from posereg.metrics import pose_errors as E
 from posereg.metrics.protocol import VSD_TAUS
 from posereg.metrics.rendering import ModelRaycaster
 from posereg.metrics.symmetry import is_symmetric, model_symmetries

@@ -6,7 +6,7 @@ import numpy as np
 import trimesh
 
 from posereg.geometry.transforms import axis_angle, random_rotation
-from posereg.metrics import errors as E
+from posereg.metrics import pose_errors as E
 from posereg.metrics.symmetry import symmetry_transforms
 
 K = np.array([[572.4114, 0, 325.2611], [0, 573.57043, 242.04899], [0, 0, 1.0]])
