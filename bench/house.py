@@ -1,0 +1,252 @@
+"""The house figures of issue 23 for every ``.py`` under ``posereg/`` and ``bench/`` of a checkout.
+
+    python bench/house.py [--root CHECKOUT] [--json HOUSE.json]
+
+Module docstring lines (how many over 10, the 10 longest); bench files over 350 lines, posereg files over 400;
+import cycles among posereg modules, read with ``ast`` (module-level imports only, ``if TYPE_CHECKING:`` left
+out; then function-level imports too): cyclic groups (strongly connected components), their modules and the
+elementary cycles. An import names the most specific module that exists; ``importlib`` calls are not seen.
+``--root``: another checkout (a ``git worktree`` of an older commit), so two commits' figures compare.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import json
+import sys
+from pathlib import Path
+
+DOC_LINES = 10
+LIMITS = {"bench": 350, "posereg": 400}
+MAX_CYCLES = 100_000  # elementary cycles counted up to this many
+
+
+def python_files(root: Path) -> list[Path]:
+    return sorted(p for top in LIMITS for p in (root / top).rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def docstring_lines(tree: ast.Module) -> int:
+    """Source lines of the module docstring (0 without one)."""
+    first = tree.body[0] if tree.body else None
+    if (
+        isinstance(first, ast.Expr)
+        and isinstance(first.value, ast.Constant)
+        and isinstance(first.value.value, str)
+    ):
+        return first.end_lineno - first.lineno + 1
+    return 0
+
+
+def module_name(root: Path, path: Path) -> str:
+    parts = list(path.relative_to(root).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _type_checking(node: ast.If) -> bool:
+    t = node.test
+    return (isinstance(t, ast.Name) and t.id == "TYPE_CHECKING") or (
+        isinstance(t, ast.Attribute) and t.attr == "TYPE_CHECKING"
+    )
+
+
+def _imports(body: list[ast.stmt], in_function: bool):
+    """(import node, inside a function) for the imports of ``body``, nested blocks included."""
+    for node in body:
+        if isinstance(node, ast.Import | ast.ImportFrom):
+            yield node, in_function
+        elif isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+            yield from _imports(node.body, True)
+        elif isinstance(node, ast.If) and _type_checking(node):
+            continue
+        else:
+            for field in ("body", "orelse", "finalbody", "handlers", "cases"):
+                inner = getattr(node, field, None)
+                if isinstance(inner, list):
+                    yield from _imports([n for n in inner if isinstance(n, ast.AST)], in_function)
+
+
+def _targets(node: ast.Import | ast.ImportFrom, name: str, is_package: bool, modules: set[str]) -> set[str]:
+    """The posereg modules one import statement names."""
+    if isinstance(node, ast.Import):
+        bases = [a.name for a in node.names]
+        candidates = [[b] for b in bases]
+    else:
+        base = node.module or ""
+        if node.level:
+            pkg = name.split(".") if is_package else name.split(".")[:-1]
+            pkg = pkg[: len(pkg) - (node.level - 1)]
+            base = ".".join([*pkg, *([base] if base else [])])
+        candidates = [[f"{base}.{a.name}", base] for a in node.names]
+    out = set()
+    for options in candidates:
+        for mod in options:
+            while mod and mod not in modules:
+                mod = mod.rpartition(".")[0]  # `import posereg.a.b.C`-like names: the module that holds it
+            if mod:
+                out.add(mod)
+                break
+    return out
+
+
+def import_graphs(root: Path) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    """(module-level imports, all imports): module → the posereg modules it imports."""
+    files = {module_name(root, p): p for p in python_files(root) if p.relative_to(root).parts[0] == "posereg"}
+    modules = set(files)
+    top: dict[str, set[str]] = {m: set() for m in modules}
+    every: dict[str, set[str]] = {m: set() for m in modules}
+    for name, path in files.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"))
+        for node, in_function in _imports(tree.body, False):
+            found = _targets(node, name, path.name == "__init__.py", modules)
+            every[name] |= found
+            if not in_function:
+                top[name] |= found
+    return top, every
+
+
+def components(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out: list[list[str]] = []
+    counter = 0
+    for start in sorted(graph):
+        if start in index:
+            continue
+        work = [(start, iter(sorted(graph[start])))]
+        index[start] = low[start] = counter
+        counter += 1
+        stack.append(start)
+        on.add(start)
+        while work:
+            v, it = work[-1]
+            w = next(it, None)
+            if w is not None:
+                if w not in index:
+                    index[w] = low[w] = counter
+                    counter += 1
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                elif w in on:
+                    low[v] = min(low[v], index[w])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                out.append(sorted(comp))
+    return out
+
+
+def cyclic_groups(graph: dict[str, set[str]]) -> list[list[str]]:
+    return [c for c in components(graph) if len(c) > 1 or c[0] in graph[c[0]]]
+
+
+def count_cycles(graph: dict[str, set[str]], limit: int = MAX_CYCLES) -> int:
+    """Elementary cycles, each counted once from its smallest module (up to ``limit``)."""
+    n = 0
+    for group in cyclic_groups(graph):
+        members = set(group)
+        for start in group:
+            allowed = {m for m in members if m >= start}
+            path, on = [start], {start}
+            work = [iter(sorted(graph[start] & allowed))]
+            while work:
+                w = next(work[-1], None)
+                if w is None:
+                    work.pop()
+                    on.discard(path.pop())
+                    continue
+                if w == start:
+                    n += 1
+                    if n >= limit:
+                        return n
+                elif w not in on:
+                    path.append(w)
+                    on.add(w)
+                    work.append(iter(sorted(graph[w] & allowed)))
+    return n
+
+
+def figures(root: Path) -> dict:
+    docs, lines = {}, {}
+    for p in python_files(root):
+        rel = str(p.relative_to(root))
+        text = p.read_text(encoding="utf-8")
+        lines[rel] = len(text.splitlines())
+        docs[rel] = docstring_lines(ast.parse(text))
+    long_docs = sorted(((n, f) for f, n in docs.items() if n > DOC_LINES), key=lambda x: (-x[0], x[1]))
+    over = {
+        top: sorted(((n, f) for f, n in lines.items() if f.startswith(top + "/") and n > limit), reverse=True)
+        for top, limit in LIMITS.items()
+    }
+    cycles = {}
+    for kind, graph in zip(("module_level", "all"), import_graphs(root), strict=True):
+        groups = cyclic_groups(graph)
+        cycles[kind] = {
+            "groups": len(groups),
+            "modules": sum(len(g) for g in groups),
+            "cycles": count_cycles(graph),
+            "members": groups,
+        }
+    return {
+        "root": str(root),
+        "files": len(lines),
+        "docstrings_over_10": len(long_docs),
+        "docstrings_top10": [{"file": f, "lines": n} for n, f in long_docs[:10]],
+        "bench_over_350": [{"file": f, "lines": n} for n, f in over["bench"]],
+        "posereg_over_400": [{"file": f, "lines": n} for n, f in over["posereg"]],
+        "import_cycles": cycles,
+    }
+
+
+def render(fig: dict) -> str:
+    out = [f"house of {fig['root']}: {fig['files']} files under posereg/ and bench/"]
+    out.append(f"module docstrings over {DOC_LINES} lines: {fig['docstrings_over_10']}; the longest:")
+    out += [f"  {d['lines']:4d}  {d['file']}" for d in fig["docstrings_top10"]]
+    for key, label in (
+        ("bench_over_350", "bench files over 350 lines"),
+        ("posereg_over_400", "posereg files over 400 lines"),
+    ):
+        out.append(f"{label}: {len(fig[key])}")
+        out += [f"  {d['lines']:4d}  {d['file']}" for d in fig[key]]
+    for kind, label in (
+        ("module_level", "module-level imports"),
+        ("all", "module- and function-level imports"),
+    ):
+        c = fig["import_cycles"][kind]
+        out.append(
+            f"import cycles among posereg modules, {label}: {c['cycles']} elementary cycles in "
+            f"{c['groups']} cyclic groups ({c['modules']} modules)"
+        )
+        out += [f"  {' ↔ '.join(g)}" for g in c["members"]]
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--root", type=Path, default=Path(__file__).resolve().parents[1], help="the checkout")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
+    args = ap.parse_args(argv)
+    fig = figures(args.root.resolve())
+    print(render(fig))
+    if args.json:
+        args.json.write_text(json.dumps(fig, indent=1) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
