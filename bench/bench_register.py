@@ -70,8 +70,8 @@ def main(argv: list[str] | None = None) -> int:
     env_export = {**env, "POSEREG_CACHE_DIR": str(warm_dir)}
     per_instance = []
     for i in range(args.runs):
-        csv = work / f"export{i}.csv"
-        _, r = _posereg(
+        csv, summary = work / f"export{i}.csv", work / f"export{i}.json"
+        _posereg(
             "bop-export",
             "--root",
             str(args.root),
@@ -80,13 +80,14 @@ def main(argv: list[str] | None = None) -> int:
             "--all",
             "--out",
             str(csv),
+            "--json",
+            str(summary),
             *METHOD,
             env=env_export,
         )
-        for line in r.stdout.splitlines():
-            cells = [c.strip() for c in line.strip("│┃ ").split("│")]
-            if len(cells) > 1 and all(c.replace(".", "", 1).isdigit() for c in cells if c):
-                per_instance.append(float(cells[-1]) / 1000.0)  # the "total" column, ms
+        total = json.loads(summary.read_text())["median_ms"].get("total")
+        if total is not None:
+            per_instance.append(total / 1000.0)  # median ms per instance, target cloud + method + ICP
     shutil.rmtree(work, ignore_errors=True)
     med = statistics.median
     export_s = med(per_instance) if per_instance else float("nan")

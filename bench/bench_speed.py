@@ -119,6 +119,7 @@ def main() -> None:
     ap.add_argument("--batch-size", type=int, default=16, help="instances per batched call")
     ap.add_argument("--rounds", type=int, default=1, help="timed passes of each method, alternating")
     ap.add_argument("--max-images", type=int, default=None, help="at most N evenly spaced images")
+    ap.add_argument("--json", type=Path, default=None, help="also write the figures as JSON here")
     args = ap.parse_args()
 
     import torch
@@ -168,6 +169,19 @@ def main() -> None:
         f"wall {a['wall/inst'] / b['wall/inst']:.2f}×"
     )
     print(f"median total ms: ransac+icp {a['total']:.1f}, dcp-mn+icp {b['total']:.1f}")
+    if args.json:  # what bench/run.py's targets read
+        figures = {
+            "dataset": ds.name,
+            "split": split,
+            "instances": int(a["n"]),
+            "learned": learned,
+            "hypotheses": args.hypotheses,
+            "rounds": args.rounds,
+            "methods": rows,
+            "median_total_ms": {"ransac+icp": a["total"], "dcp-mn+icp": b["total"]},
+            "ratio_of_rounds": ratio,
+        }
+        args.json.write_text(json.dumps(figures, indent=1) + "\n")
 
 
 if __name__ == "__main__":

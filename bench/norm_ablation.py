@@ -16,7 +16,9 @@ import argparse
 import time
 from pathlib import Path
 
-from bench.run import COLS, TestSet, machine, run_method, table
+from bench.inputs import TestSet
+from bench.methods import run_method
+from bench.report import COLS, machine, table
 from posereg.bop import BopDataset
 from posereg.fsutil import atomic_write
 

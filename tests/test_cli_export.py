@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 from test_pipeline import N_FAILURES, N_ROWS, validate_csv, write_tiny_bop
 
@@ -50,6 +52,17 @@ def test_export_to_a_file_with_refinement(tiny_root, tmp_path, capsys):
     assert rc == 0
     assert len(read_results(out)) == N_ROWS
     assert "icp" in capsys.readouterr().out
+
+
+def test_export_writes_its_summary_as_json(tiny_root, tmp_path):
+    out, summary = tmp_path / "x.csv", tmp_path / "x.json"
+    rc = main(
+        ["bop-export", "--root", str(tiny_root), "--method", "icp", "--out", str(out), "--json", str(summary)]
+    )
+    assert rc == 0
+    s = json.loads(summary.read_text())
+    assert (s["results"], s["rows"], s["failures"], s["images_resumed"]) == (str(out), N_ROWS, N_FAILURES, 0)
+    assert {"cloud", "register", "total"} <= set(s["median_ms"]) and s["median_ms"]["total"] > 0
 
 
 @pytest.mark.parametrize(

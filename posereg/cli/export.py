@@ -31,7 +31,7 @@ from posereg.bop import io
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console
 from posereg.errors import input_error
-from posereg.fsutil import check_output, check_output_dir
+from posereg.fsutil import check_output, check_output_dir, write_json
 from posereg.methods.base import RegistrationMethod
 
 
@@ -115,6 +115,9 @@ def bop_export(
     min_score: float = typer.Option(
         None, "--min-score", help="With --detections: skip detections scored below this (default: all)."
     ),
+    json_out: Path = typer.Option(
+        None, "--json", help="Also write the run's summary (counts, median ms per instance) as JSON here."
+    ),
 ) -> None:
     """Estimate every target of a BOP split and write a BOP19 results CSV (with per-image time)."""
     from posereg import diskcache
@@ -126,6 +129,8 @@ def bop_export(
 
     folder = out.endswith(("/", os.sep)) or Path(out).is_dir()
     (check_output_dir if folder else check_output)(Path(out), "--out")
+    if json_out is not None:
+        check_output(json_out, "--json")
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
@@ -191,3 +196,17 @@ def bop_export(
             stages.add_column(k, justify="right")
         stages.add_row(*(f"{v:.1f}" for v in ms.values()))
         console.print(stages)
+    if json_out is not None:
+        write_json(
+            json_out,
+            {
+                "results": str(out_csv),
+                "images": report.n_images,
+                "images_resumed": report.n_images_skipped,
+                "targets": report.n_targets,
+                "instances": report.n_instances,
+                "rows": report.n_rows,
+                "failures": len(report.failures),
+                "median_ms": ms,
+            },
+        )

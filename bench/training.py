@@ -1,0 +1,111 @@
+"""The benchmark's training: each network in its own ``posereg train`` process, a few at a time, reused
+when a finished run has the same configuration, the main pair then fine-tuned when the mode says so."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from bench.modes import Mode, Network, log, steps
+
+
+def _run_dir(work: Path, net: Network, stage: int) -> Path:
+    """Stage 0 trains ``net``; stage 1 fine-tunes stage 0's best checkpoint (Mode.finetune)."""
+    return work / "runs" / (net.name if stage == 0 else f"{net.name}-ft")
+
+
+def _stage_overrides(net: Network, mode: Mode, stage: int) -> tuple[int | None, float | None]:
+    """(iterations, lr) of a stage; None keeps the preset's."""
+    if stage == 1:
+        assert mode.finetune is not None
+        return mode.finetune
+    return steps(net, mode), None
+
+
+def _train_args(net: Network, cache: Path, work: Path, mode: Mode, seed: int, stage: int = 0) -> list[str]:
+    run = _run_dir(work, net, stage)
+    args = ["train", "--data", str(cache), "--model", net.model, "--preset", mode.preset, "--out", str(run)]
+    args += ["--norm", net.norm, "--loss", net.loss, "--seed", str(seed), "--device", "auto"]
+    iterations, lr = _stage_overrides(net, mode, stage)
+    if iterations:
+        args += ["--iterations", str(iterations)]
+    if stage == 1:
+        args += ["--lr", str(lr), "--init", str(_run_dir(work, net, 0) / "best.pt")]
+    if (run / "last.pt").is_file():
+        args.append("--resume")  # an interrupted benchmark continues its runs
+    return args
+
+
+def _same_config(run: Path, net: Network, mode: Mode, seed: int, stage: int = 0) -> bool:
+    """Whether the finished run in ``run`` was trained with the configuration this benchmark asks for."""
+    from posereg.training import make_config
+
+    iterations, lr = _stage_overrides(net, mode, stage)
+    want = make_config(
+        mode.preset, model=net.model, norm=net.norm, loss=net.loss, seed=seed, iterations=iterations, lr=lr
+    )
+    try:
+        have = json.loads((run / "config.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return have == json.loads(json.dumps(want.to_dict()))
+
+
+def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, seed: int, parallel: int):
+    """Train (or reuse) ``nets``, ``parallel`` at a time (one thread each), each main network then fine-tuned
+    when the mode says so; → {name: (best.pt of its last stage, that stage's summary)}."""
+    out: dict[str, tuple[Path, dict]] = {}
+    running: list[tuple[Network, int, subprocess.Popen, float]] = []
+    todo = [(n, 0) for n in nets]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"} if parallel > 1 else dict(os.environ)
+
+    def done(net: Network, stage: int, summary: dict) -> None:
+        if stage == 0 and net.main and mode.finetune:
+            todo.insert(0, (net, 1))  # the fine-tune starts next
+        else:
+            out[net.name] = (_run_dir(work, net, stage) / "best.pt", summary)
+
+    def finish(net: Network, stage: int, proc: subprocess.Popen, t0: float) -> None:
+        run = _run_dir(work, net, stage)
+        if proc.wait() != 0 or not (run / "best.pt").is_file():
+            raise SystemExit(f"training {run.name} failed (exit {proc.returncode}); see {run}/train.log")
+        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
+        summary.setdefault("wall_s", time.perf_counter() - t0)
+        log(f"  {run.name} trained in {(time.perf_counter() - t0) / 60:.1f} min")
+        done(net, stage, summary)
+
+    while todo or running:
+        while todo and len(running) < parallel:
+            net, stage = todo.pop(0)
+            run = _run_dir(work, net, stage)
+            if (run / "best.pt").is_file() and (run / "summary.json").is_file():
+                if _same_config(run, net, mode, seed, stage):
+                    done(net, stage, json.loads((run / "summary.json").read_text()))
+                    continue
+                stale = run.with_name(f"{run.name}.stale")
+                shutil.rmtree(stale, ignore_errors=True)
+                run.rename(stale)  # trained with another recipe: kept aside, trained again
+                log(f"  {run.name}: the finished run used another configuration; moved to {stale}")
+            later = _run_dir(work, net, 1)
+            if stage == 0 and later.is_dir():  # a fine-tune of an earlier stage-0 run: set aside too
+                shutil.rmtree(later.with_name(f"{later.name}.stale"), ignore_errors=True)
+                later.rename(later.with_name(f"{later.name}.stale"))
+            run.mkdir(parents=True, exist_ok=True)
+            args = _train_args(net, cache, work, mode, seed, stage)
+            log(f"training {run.name}: posereg {' '.join(args)}")
+            logf = open(run / "train.log", "a")  # noqa: SIM115 - closed with the process
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "posereg", *args], stdout=logf, stderr=logf, env=env
+            )
+            running.append((net, stage, proc, time.perf_counter()))
+        for item in list(running):
+            if item[2].poll() is not None:
+                running.remove(item)
+                finish(*item)
+        time.sleep(1.0)
+    return out
