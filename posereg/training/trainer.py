@@ -21,13 +21,9 @@
 from __future__ import annotations
 
 import contextlib
-import csv
-import io
-import json
 import math
-import os
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,65 +31,29 @@ import numpy as np
 import torch
 import torch.distributed as dist
 from torch import nn
-from torch.utils.data import DataLoader, Dataset, Sampler
+from torch.utils.data import DataLoader
 
-from posereg.data.augment import RotationSchedule
 from posereg.data.cache import PairCache
-from posereg.data.pairs import PairDataset
-from posereg.data.rendered import OnlineData, RenderedPairs
+from posereg.data.rendered import OnlineData
 from posereg.errors import PoseregError, input_error
-from posereg.fsutil import atomic_write, clean_stale_temps, file_lock, write_json
+from posereg.fsutil import write_json
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.losses import choose_symmetry, nll_loss, svd_loss
 from posereg.models.dcp import build_model, matches_from_log_assignment, pose_from_matches
 from posereg.models.device import resolve_device
 from posereg.training import idam as idam_training
 from posereg.training.checkpoint import read_checkpoint, save_checkpoint
+from posereg.training.datasets import check_dataset, split_rows, train_datasets  # noqa: F401 (split_rows, re-exported)
+from posereg.training.distributed import (
+    DistInfo,  # noqa: F401 (re-exported)
+    StepSampler,
+    all_ranks_true,
+    any_rank_true,
+    dist_from_env,
+)
 from posereg.training.presets import TrainConfig
+from posereg.training.run_dir import RUN_FILES, MetricsLog, claim  # noqa: F401 (RUN_FILES, re-exported)
 from posereg.training.validation import summarize
-
-
-@dataclass
-class DistInfo:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-
-def _dist_from_env() -> DistInfo:
-    """torchrun sets WORLD_SIZE/RANK/LOCAL_RANK; without them (or WORLD_SIZE=1) no process group is made."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
-    if world <= 1:
-        return DistInfo()
-    return DistInfo(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-
-
-class StepSampler(Sampler[list[int]]):
-    """Batches of global sample indices for steps [start, end) of one rank."""
-
-    def __init__(self, start: int, end: int, batch: int, dist_info: DistInfo):
-        self.start, self.end, self.batch, self.d = start, end, batch, dist_info
-
-    def __len__(self) -> int:
-        return max(0, self.end - self.start)
-
-    def __iter__(self) -> Iterator[list[int]]:
-        for s in range(self.start, self.end):
-            base = (s * self.d.world + self.d.rank) * self.batch
-            yield list(range(base, base + self.batch))
-
-
-def split_rows(n: int, val_size: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """Training rows and held-out validation rows (≤ val_size, ≤ 10 % of the rows), seeded permutation."""
-    perm = np.random.default_rng([seed, 7919]).permutation(n)
-    n_val = min(val_size, max(1, n // 10)) if n >= 2 else 0
-    if n_val == 0:
-        return perm, perm  # one sample: validate on it (reported honestly as not held out)
-    return perm[n_val:], perm[:n_val]
 
 
 def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor]:
@@ -109,20 +69,6 @@ def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[to
             s2t, t2s = choose_symmetry(log_p, *sym, config.nll_balance)
         return nll_loss(log_p, s2t, t2s, config.nll_balance), log_p
     return svd_loss(log_p, batch["source"], batch["target"], batch["R"], batch["t"]), log_p
-
-
-def all_ranks_true(flag: bool, device: torch.device) -> bool:
-    """Whether ``flag`` holds on every rank (all-reduce MIN); the flag itself without a process group."""
-    if not (dist.is_available() and dist.is_initialized()) or dist.get_world_size() == 1:
-        return flag
-    t = torch.tensor([1 if flag else 0], dtype=torch.int32, device=device)
-    dist.all_reduce(t, op=dist.ReduceOp.MIN)
-    return bool(t.item())
-
-
-def any_rank_true(flag: bool, device: torch.device) -> bool:
-    """Whether ``flag`` holds on some rank (all-reduce MAX), e.g. one rank's time limit stops them all."""
-    return not all_ranks_true(not flag, device)
 
 
 def train_step(
@@ -178,40 +124,6 @@ def _score(metrics: dict) -> tuple[float, float]:
     return (metrics["val_acc10"], -metrics["val_rot_median"])
 
 
-class MetricsLog:
-    """metrics.jsonl (append-only, truncated to the resumed step) mirrored as metrics.csv."""
-
-    def __init__(self, run_dir: Path, resume_step: int | None):
-        self.jsonl = run_dir / "metrics.jsonl"
-        self.csv = run_dir / "metrics.csv"
-        self.rows: list[dict] = []
-        if resume_step is not None and self.jsonl.exists():
-            for line in self.jsonl.read_text(encoding="utf-8").splitlines():
-                with contextlib.suppress(ValueError):
-                    row = json.loads(line)
-                    if row.get("step", 0) <= resume_step:
-                        self.rows.append(row)
-        self._rewrite()
-
-    def _rewrite(self) -> None:
-        with atomic_write(self.jsonl) as f:
-            for r in self.rows:
-                f.write(json.dumps(r) + "\n")
-        keys: list[str] = []
-        for r in self.rows:
-            keys += [k for k in r if k not in keys]
-        buf = io.StringIO()
-        w = csv.DictWriter(buf, fieldnames=keys)
-        w.writeheader()
-        w.writerows(self.rows)
-        with atomic_write(self.csv) as f:
-            f.write(buf.getvalue())
-
-    def add(self, row: dict) -> None:
-        self.rows.append(row)
-        self._rewrite()
-
-
 @dataclass
 class TrainResult:
     run_dir: Path
@@ -224,69 +136,12 @@ class TrainResult:
     last_val: dict | None
 
 
-def _check_writable(run_dir: Path) -> None:
-    try:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        probe = run_dir / ".write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except OSError as e:
-        raise input_error(run_dir, f"run folder is not writable ({e.strerror or e})") from None
-
-
-def _datasets(data: PairCache | OnlineData, config: TrainConfig, per_step: int) -> tuple[Dataset, Dataset]:
-    """(training stream, fixed held-out set): cache rows split once, or pairs rendered on the fly."""
-    mc = config.model
-    if isinstance(data, OnlineData):
-        common = (data.models, mc.n_source, mc.n_target, config.assign_ratio, config.rotation, config.seed)
-        train_ds = RenderedPairs(
-            *common, spec=data.spec, samples_per_step=per_step, length=config.iterations * per_step
-        )
-        return train_ds, RenderedPairs(*common, spec=data.spec, length=config.val_size, held_out=True)
-    train_rows, val_rows = split_rows(len(data), config.val_size, config.seed)
-    train_ds = PairDataset(
-        data,
-        mc.n_source,
-        mc.n_target,
-        config.assign_ratio,
-        config.rotation,
-        config.seed,
-        rows=train_rows,
-        samples_per_step=per_step,
-        length=config.iterations * per_step,
-    )
-    val_ds = PairDataset(
-        data,
-        mc.n_source,
-        mc.n_target,
-        config.assign_ratio,
-        RotationSchedule(config.rotation.end, config.rotation.end),
-        config.seed + 1,
-        rows=val_rows,
-        fixed=True,
-        length=len(val_rows),
-    )
-    return train_ds, val_ds
-
-
-def _check_dataset(check: PairCache, config: TrainConfig) -> PairDataset:
-    """Every row of a (real) check cache once, at the schedule's final angle: the curve on real data."""
-    mc = config.model
-    angle = RotationSchedule(config.rotation.end, config.rotation.end)
-    return PairDataset(
-        check, mc.n_source, mc.n_target, config.assign_ratio, angle, config.seed + 2, fixed=True
-    )
-
-
 def learning_rate(config: TrainConfig, step: int) -> float:
     """The rate at ``step``: constant, or cosine from ``lr`` to ``lr · lr_final`` over the run."""
     if config.lr_schedule == "constant":
         return config.lr
     f = min(max(step / max(config.iterations, 1), 0.0), 1.0)
     return config.lr * (config.lr_final + (1.0 - config.lr_final) * 0.5 * (1.0 + math.cos(math.pi * f)))
-
-
-RUN_FILES = ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "config.json", "summary.json")
 
 
 def train(
@@ -314,20 +169,8 @@ def train(
     run_dir = Path(run_dir)
     if max_seconds is not None and not max_seconds > 0:
         raise PoseregError(f"the time limit must be > 0 seconds, got {max_seconds}")
-    with contextlib.ExitStack() as held:
-        if _dist_from_env().main:
-            _check_writable(run_dir)
-            held.enter_context(file_lock(run_dir / ".lock", run_dir))
-            for name in RUN_FILES:
-                clean_stale_temps(run_dir / name)
-            metrics = run_dir / "metrics.jsonl"
-            if resume and not (run_dir / "last.pt").exists() and metrics.is_file() and metrics.stat().st_size:
-                raise input_error(
-                    run_dir,
-                    "--resume: no last.pt to continue from, but metrics.jsonl holds a run; "
-                    "restore last.pt or pick another --out (nothing was changed)",
-                )
-        return _train(
+    with claim(run_dir, resume) if dist_from_env().main else contextlib.nullcontext():
+        trainer = Trainer(
             data,
             config,
             run_dir,
@@ -339,181 +182,253 @@ def train(
             callback=callback,
             check=check,
         )
+        return trainer.run()
 
 
-def _train(
-    data: PairCache | OnlineData,
-    config: TrainConfig,
-    run_dir: str | Path,
-    *,
-    device: str = "auto",
-    resume: bool = False,
-    init: str | Path | None = None,
-    workers: int = 0,
-    max_seconds: float | None = None,
-    callback: Callable[[dict], None] | None = None,
-    check: PairCache | None = None,
-) -> TrainResult:
-    """:func:`train` once the run folder is locked."""
-    dinfo = _dist_from_env()
-    if dinfo.world > 1 and not dist.is_initialized():
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-    dev = resolve_device(device)
-    if dev.type == "cuda" and dinfo.world > 1:
-        dev = torch.device("cuda", dinfo.local_rank)
-        torch.cuda.set_device(dev)
-    last_path, best_path = run_dir / "last.pt", run_dir / "best.pt"
-    ckpt = None
-    if resume and last_path.exists():
-        ckpt = read_checkpoint(last_path)
-        saved = TrainConfig.from_dict(ckpt["train_config"])
-        same_loss = (saved.loss, saved.nll_balance) == (config.loss, config.nll_balance)
-        if saved.model != config.model or not same_loss:
-            raise input_error(last_path, "checkpoint was trained with another model/loss configuration")
-        config = TrainConfig.from_dict({**saved.to_dict(), "iterations": config.iterations})
-    elif not resume and last_path.exists():
-        raise input_error(
-            run_dir, "already holds a run (last.pt); pass --resume to continue it or pick another --out"
+class Trainer:
+    """One run of :func:`train` once its folder is locked: set up on construction (process group and
+    device, the config of a resumed run, model and Adam, their resumed or initial state, data, log), then
+    :meth:`run` the loop (:meth:`one_step`, then log, :meth:`validate`, :meth:`checkpoint` on their steps)."""
+
+    def __init__(
+        self,
+        data: PairCache | OnlineData,
+        config: TrainConfig,
+        run_dir: str | Path,
+        *,
+        device: str = "auto",
+        resume: bool = False,
+        init: str | Path | None = None,
+        workers: int = 0,
+        max_seconds: float | None = None,
+        callback: Callable[[dict], None] | None = None,
+        check: PairCache | None = None,
+    ):
+        self.data, self.run_dir = data, Path(run_dir)
+        self.max_seconds, self.callback = max_seconds, callback
+        self.dinfo = dist_from_env()
+        self.dev = self._setup_device(device)
+        self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
+        self.config, ckpt = self._resumed_config(config, resume)
+        self._setup_model()
+        self._restore(ckpt, init)
+        self._setup_data(workers, check)
+        self._setup_log(resumed=ckpt is not None)
+
+    # --- setup ------------------------------------------------------------------------------------
+
+    def _setup_device(self, device: str) -> torch.device:
+        """The process group under torchrun (made once), and this rank's device."""
+        if self.dinfo.world > 1 and not dist.is_initialized():
+            dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        dev = resolve_device(device)
+        if dev.type == "cuda" and self.dinfo.world > 1:
+            dev = torch.device("cuda", self.dinfo.local_rank)
+            torch.cuda.set_device(dev)
+        return dev
+
+    def _resumed_config(self, config: TrainConfig, resume: bool) -> tuple[TrainConfig, dict | None]:
+        """(the run's config, the last.pt it continues or None): a resumed run keeps its saved config but
+        ``iterations``; a new run refuses a folder that holds one."""
+        if resume and self.last_path.exists():
+            ckpt = read_checkpoint(self.last_path)
+            saved = TrainConfig.from_dict(ckpt["train_config"])
+            same_loss = (saved.loss, saved.nll_balance) == (config.loss, config.nll_balance)
+            if saved.model != config.model or not same_loss:
+                raise input_error(
+                    self.last_path, "checkpoint was trained with another model/loss configuration"
+                )
+            return TrainConfig.from_dict({**saved.to_dict(), "iterations": config.iterations}), ckpt
+        if not resume and self.last_path.exists():
+            raise input_error(
+                self.run_dir,
+                "already holds a run (last.pt); pass --resume to continue it or pick another --out",
+            )
+        return config, None
+
+    def _setup_model(self) -> None:
+        """The model (torch seeded with the run's seed first), its Adam, and a new run's state."""
+        config = self.config
+        torch.manual_seed(config.seed)
+        self.model = build_model(config.model).to(self.dev)
+        self.optimizer = torch.optim.Adam(
+            self.model.parameters(), lr=config.lr, weight_decay=config.weight_decay
         )
+        self.start, self.skipped, self.best, self.best_metrics = 0, 0, None, None
+        self.origin: dict | None = None  # {"checkpoint", "step"} of a fine-tune
 
-    mc = config.model
-    torch.manual_seed(config.seed)
-    model = build_model(mc).to(dev)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    start, skipped, best, best_metrics = 0, 0, None, None
-    origin = ckpt.get("init") if ckpt is not None else None  # {"checkpoint", "step"} of a fine-tune
-    if ckpt is None and init is not None:
-        first = read_checkpoint(init)
-        if first.get("model_config") != mc.to_dict():
-            raise input_error(init, "checkpoint has another model configuration than this run")
-        model.load_state_dict(first["model_state"])
-        origin = {"checkpoint": str(init), "step": int(first.get("step", 0))}
-    if ckpt is not None:
-        model.load_state_dict(ckpt["model_state"])
-        optimizer.load_state_dict(ckpt["optimizer_state"])
-        start, skipped = int(ckpt["step"]), int(ckpt["skipped_steps"])
-        best_metrics = ckpt.get("best_metrics")
-        best = _score(best_metrics) if best_metrics else None
-        torch.set_rng_state(ckpt["torch_rng"])
-    train_model: nn.Module = model
-    if dinfo.world > 1:
-        train_model = nn.parallel.DistributedDataParallel(
-            model, device_ids=[dev.index] if dev.type == "cuda" else None
+    def _restore(self, ckpt: dict | None, init: str | Path | None) -> None:
+        """Continue ``ckpt`` (weights, Adam, step, skipped steps, best, torch RNG), or start from ``init``'s
+        weights (a fine-tune); then the model the steps train (DDP under torchrun)."""
+        if ckpt is not None:
+            self.origin = ckpt.get("init")
+            self.model.load_state_dict(ckpt["model_state"])
+            self.optimizer.load_state_dict(ckpt["optimizer_state"])
+            self.start, self.skipped = int(ckpt["step"]), int(ckpt["skipped_steps"])
+            self.best_metrics = ckpt.get("best_metrics")
+            self.best = _score(self.best_metrics) if self.best_metrics else None
+            torch.set_rng_state(ckpt["torch_rng"])
+        elif init is not None:
+            first = read_checkpoint(init)
+            if first.get("model_config") != self.config.model.to_dict():
+                raise input_error(init, "checkpoint has another model configuration than this run")
+            self.model.load_state_dict(first["model_state"])
+            self.origin = {"checkpoint": str(init), "step": int(first.get("step", 0))}
+        self.train_model: nn.Module = self.model
+        if self.dinfo.world > 1:
+            self.train_model = nn.parallel.DistributedDataParallel(
+                self.model, device_ids=[self.dev.index] if self.dev.type == "cuda" else None
+            )
+
+    def _setup_data(self, workers: int, check: PairCache | None) -> None:
+        """The training loader from the run's first step, the held-out loader and the check loader."""
+        config = self.config
+        self.per_step = config.batch_size * self.dinfo.world
+        train_ds, val_ds = train_datasets(self.data, config, self.per_step)
+        self.loader = DataLoader(
+            train_ds,
+            batch_sampler=StepSampler(self.start, config.iterations, config.batch_size, self.dinfo),
+            num_workers=workers,
         )
+        self.val_loader = DataLoader(val_ds, batch_size=config.batch_size, shuffle=False, num_workers=0)
+        self.check_loader = None
+        if check is not None:
+            self.check_loader = DataLoader(
+                check_dataset(check, config), batch_size=config.batch_size, num_workers=0
+            )
 
-    per_step = config.batch_size * dinfo.world
-    train_ds, val_ds = _datasets(data, config, per_step)
-    loader = DataLoader(
-        train_ds,
-        batch_sampler=StepSampler(start, config.iterations, config.batch_size, dinfo),
-        num_workers=workers,
-    )
-    val_loader = DataLoader(val_ds, batch_size=config.batch_size, shuffle=False, num_workers=0)
-    check_loader = None
-    if check is not None:
-        check_loader = DataLoader(_check_dataset(check, config), batch_size=config.batch_size, num_workers=0)
+    def _setup_log(self, resumed: bool) -> None:
+        """Rank 0: metrics.jsonl / .csv (a resumed run's cut to its step) and config.json."""
+        self.log = MetricsLog(self.run_dir, self.start if resumed else None) if self.dinfo.main else None
+        if self.dinfo.main:
+            data = self.data
+            described = data.describe() if isinstance(data, OnlineData) else {"online": False, **data.meta}
+            write_json(self.run_dir / "config.json", {**self.config.to_dict(), "data": described})
 
-    log = MetricsLog(run_dir, start if ckpt is not None else None) if dinfo.main else None
-    if dinfo.main:
-        described = data.describe() if isinstance(data, OnlineData) else {"online": False, **data.meta}
-        write_json(run_dir / "config.json", {**config.to_dict(), "data": described})
+    # --- the run ----------------------------------------------------------------------------------
 
-    def checkpoint(path: Path, step: int) -> None:
+    def checkpoint(self, path: Path, step: int) -> None:
         save_checkpoint(
             path,
-            model,
-            mc,
-            train_config=config.to_dict(),
-            optimizer_state=optimizer.state_dict(),
+            self.model,
+            self.config.model,
+            train_config=self.config.to_dict(),
+            optimizer_state=self.optimizer.state_dict(),
             step=step,
-            skipped_steps=skipped,
-            best_metrics=best_metrics,
+            skipped_steps=self.skipped,
+            best_metrics=self.best_metrics,
             torch_rng=torch.get_rng_state(),
-            init=origin,
+            init=self.origin,
         )
 
-    def validate(step: int) -> dict:
-        nonlocal best, best_metrics
-        m = evaluate_batches(model, val_loader, config, dev)
+    def validate(self, step: int) -> dict:
+        """Held-out (and check) metrics at ``step``, logged; a new best is saved as best.pt."""
+        m = evaluate_batches(self.model, self.val_loader, self.config, self.dev)
         m = {"step": step, **m}
-        if check_loader is not None:
-            c = evaluate_batches(model, check_loader, config, dev)
+        if self.check_loader is not None:
+            c = evaluate_batches(self.model, self.check_loader, self.config, self.dev)
             m.update({"check_" + k.removeprefix("val_"): v for k, v in c.items()})
-        log.add(m)
-        if best is None or _score(m) > best:
-            best, best_metrics = _score(m), m
-            checkpoint(best_path, step)
+        self.log.add(m)
+        if self.best is None or _score(m) > self.best:
+            self.best, self.best_metrics = _score(m), m
+            self.checkpoint(self.best_path, step)
         return m
 
-    t0 = time.perf_counter()
-    train_time, done, step, last_val = 0.0, 0, start, None
-    window: list[float] = []
-    wait_time = 0.0  # of train_time: the optimizer waiting for the next batch
-    ts = time.perf_counter()  # throughput counts data loading + the step, not validation or checkpoints
-    for batch in loader:
-        wait_time += time.perf_counter() - ts
-        batch = {k: v.to(dev) for k, v in batch.items()}
-        for group in optimizer.param_groups:
-            group["lr"] = learning_rate(config, step)
-        loss = train_step(train_model, optimizer, batch, config)
-        train_time += time.perf_counter() - ts
-        step += 1
-        done += 1
+    def one_step(self, batch: dict) -> float | None:
+        """One optimizer step on ``batch`` (on the device) at the current step's learning rate, counted."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.config, self.step)
+        loss = train_step(self.train_model, self.optimizer, batch, self.config)
+        self.step += 1
+        self.done += 1
         if loss is None:
-            skipped += 1
+            self.skipped += 1
         else:
-            window.append(loss)
-        # every rank stops at the same step: a per-rank clock would leave the others in the next all-reduce
-        stop = any_rank_true(max_seconds is not None and time.perf_counter() - t0 > max_seconds, dev)
-        row = None
-        if dinfo.main and (step % config.log_every == 0 or step == config.iterations or stop):
-            row = {
-                "step": step,
-                "loss": float(np.mean(window)) if window else math.nan,
-                "skipped_steps": skipped,
-                "max_rotation_deg": config.rotation.at(step),
-                "labelled_fraction": float((batch["tgt_to_src"] < mc.n_source).float().mean()),
-                "samples_per_s": done * per_step / max(train_time, 1e-9),
-                "data_wait_fraction": wait_time / max(train_time, 1e-9),
-                "lr": optimizer.param_groups[0]["lr"],
-            }
-            if not window:
-                row["loss"] = None
-            log.add(row)
-            window = []
-        validated = dinfo.main and (step % config.val_every == 0 or step == config.iterations or stop)
+            self.window.append(loss)
+        return loss
+
+    def _log_row(self, batch: dict) -> None:
+        """Rank 0: the steps since the last row (mean loss, None when all were skipped), rate, throughput."""
+        row = {
+            "step": self.step,
+            "loss": float(np.mean(self.window)) if self.window else math.nan,
+            "skipped_steps": self.skipped,
+            "max_rotation_deg": self.config.rotation.at(self.step),
+            "labelled_fraction": float((batch["tgt_to_src"] < self.config.model.n_source).float().mean()),
+            "samples_per_s": self.done * self.per_step / max(self.train_time, 1e-9),
+            "data_wait_fraction": self.wait_time / max(self.train_time, 1e-9),
+            "lr": self.optimizer.param_groups[0]["lr"],
+        }
+        if not self.window:
+            row["loss"] = None
+        self.log.add(row)
+        self.window = []
+
+    def _after_step(self, batch: dict, loss: float | None, stop: bool) -> None:
+        """Rank 0 logs, validates and checkpoints on their steps (and when stopping); then the callback,
+        and every rank waits for the others."""
+        config, main, step = self.config, self.dinfo.main, self.step
+        if main and (step % config.log_every == 0 or step == config.iterations or stop):
+            self._log_row(batch)
+        validated = main and (step % config.val_every == 0 or step == config.iterations or stop)
         if validated:
-            last_val = validate(step)
-        if dinfo.main and (step % config.ckpt_every == 0 or validated):
-            checkpoint(last_path, step)
-        if callback is not None and dinfo.main:
-            callback(
-                {"step": step, "total": config.iterations, "loss": loss, "skipped": skipped, "val": last_val}
+            self.last_val = self.validate(step)
+        if main and (step % config.ckpt_every == 0 or validated):
+            self.checkpoint(self.last_path, step)
+        if self.callback is not None and main:
+            self.callback(
+                {
+                    "step": step,
+                    "total": config.iterations,
+                    "loss": loss,
+                    "skipped": self.skipped,
+                    "val": self.last_val,
+                }
             )
-        if dinfo.world > 1:
+        if self.dinfo.world > 1:
             dist.barrier()
-        if stop:
-            break
-        ts = time.perf_counter()
-    seconds = time.perf_counter() - t0
-    sps = done * per_step / max(train_time, 1e-9)
-    if dinfo.main:
-        write_json(
-            run_dir / "summary.json",
-            {
-                "step": step,
-                "skipped_steps": skipped,
-                "samples_per_s": sps,
-                "data_wait_fraction": wait_time / max(train_time, 1e-9),
-                "train_seconds": train_time,
-                "wall_seconds": seconds,
-                "best": best_metrics,
-                "last_val": last_val,
-                "device": str(dev),
-                "world_size": dinfo.world,
-                "init": origin,
-            },
+
+    def run(self) -> TrainResult:
+        """The loop from the run's first step to ``iterations`` or the time limit; then summary.json."""
+        t0 = time.perf_counter()
+        self.train_time, self.done, self.step, self.last_val = 0.0, 0, self.start, None
+        self.window: list[float] = []
+        self.wait_time = 0.0  # of train_time: the optimizer waiting for the next batch
+        ts = time.perf_counter()  # throughput counts data loading + the step, not validation or checkpoints
+        for batch in self.loader:
+            self.wait_time += time.perf_counter() - ts
+            batch = {k: v.to(self.dev) for k, v in batch.items()}
+            loss = self.one_step(batch)
+            self.train_time += time.perf_counter() - ts
+            # every rank stops at the same step: a per-rank clock would leave the others in an all-reduce
+            limit = self.max_seconds
+            stop = any_rank_true(limit is not None and time.perf_counter() - t0 > limit, self.dev)
+            self._after_step(batch, loss, stop)
+            if stop:
+                break
+            ts = time.perf_counter()
+        return self._finish(time.perf_counter() - t0)
+
+    def _finish(self, seconds: float) -> TrainResult:
+        sps = self.done * self.per_step / max(self.train_time, 1e-9)
+        wait = self.wait_time / max(self.train_time, 1e-9)
+        if self.dinfo.main:
+            write_json(
+                self.run_dir / "summary.json",
+                {
+                    "step": self.step,
+                    "skipped_steps": self.skipped,
+                    "samples_per_s": sps,
+                    "data_wait_fraction": wait,
+                    "train_seconds": self.train_time,
+                    "wall_seconds": seconds,
+                    "best": self.best_metrics,
+                    "last_val": self.last_val,
+                    "device": str(self.dev),
+                    "world_size": self.dinfo.world,
+                    "init": self.origin,
+                },
+            )
+        return TrainResult(
+            self.run_dir, self.step, self.skipped, sps, seconds, wait, self.best_metrics, self.last_val
         )
-    return TrainResult(
-        run_dir, step, skipped, sps, seconds, wait_time / max(train_time, 1e-9), best_metrics, last_val
-    )

@@ -1,0 +1,78 @@
+"""A training run's folder: the files a run writes, the check that it can, and metrics.jsonl / metrics.csv."""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+from posereg.errors import input_error
+from posereg.fsutil import atomic_write, clean_stale_temps, file_lock
+
+RUN_FILES = ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "config.json", "summary.json")
+
+
+def check_writable(run_dir: Path) -> None:
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        probe = run_dir / ".write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as e:
+        raise input_error(run_dir, f"run folder is not writable ({e.strerror or e})") from None
+
+
+@contextlib.contextmanager
+def claim(run_dir: Path, resume: bool) -> Iterator[None]:
+    """Rank 0's hold on a run folder for a whole run: writable, an advisory lock on RUN_DIR/.lock (a second
+    run on the folder fails at once), the temp files a killed run left removed, and a ``resume`` without
+    last.pt refused when metrics.jsonl holds a run."""
+    check_writable(run_dir)
+    with file_lock(run_dir / ".lock", run_dir):
+        for name in RUN_FILES:
+            clean_stale_temps(run_dir / name)
+        metrics = run_dir / "metrics.jsonl"
+        if resume and not (run_dir / "last.pt").exists() and metrics.is_file() and metrics.stat().st_size:
+            raise input_error(
+                run_dir,
+                "--resume: no last.pt to continue from, but metrics.jsonl holds a run; "
+                "restore last.pt or pick another --out (nothing was changed)",
+            )
+        yield
+
+
+class MetricsLog:
+    """metrics.jsonl (append-only, truncated to the resumed step) mirrored as metrics.csv."""
+
+    def __init__(self, run_dir: Path, resume_step: int | None):
+        self.jsonl = run_dir / "metrics.jsonl"
+        self.csv = run_dir / "metrics.csv"
+        self.rows: list[dict] = []
+        if resume_step is not None and self.jsonl.exists():
+            for line in self.jsonl.read_text(encoding="utf-8").splitlines():
+                with contextlib.suppress(ValueError):
+                    row = json.loads(line)
+                    if row.get("step", 0) <= resume_step:
+                        self.rows.append(row)
+        self._rewrite()
+
+    def _rewrite(self) -> None:
+        with atomic_write(self.jsonl) as f:
+            for r in self.rows:
+                f.write(json.dumps(r) + "\n")
+        keys: list[str] = []
+        for r in self.rows:
+            keys += [k for k in r if k not in keys]
+        buf = io.StringIO()
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(self.rows)
+        with atomic_write(self.csv) as f:
+            f.write(buf.getvalue())
+
+    def add(self, row: dict) -> None:
+        self.rows.append(row)
+        self._rewrite()
