@@ -27,15 +27,9 @@ def python_files(root: Path) -> list[Path]:
 
 
 def docstring_lines(tree: ast.Module) -> int:
-    """Source lines of the module docstring (0 without one)."""
-    first = tree.body[0] if tree.body else None
-    if (
-        isinstance(first, ast.Expr)
-        and isinstance(first.value, ast.Constant)
-        and isinstance(first.value.value, str)
-    ):
-        return first.end_lineno - first.lineno + 1
-    return 0
+    """Text lines of the module docstring, as ``ast.get_docstring`` cleans it (0 without one)."""
+    doc = ast.get_docstring(tree)
+    return len(doc.splitlines()) if doc else 0
 
 
 def module_name(root: Path, path: Path) -> str:

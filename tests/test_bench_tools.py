@@ -42,7 +42,7 @@ def test_house_counts_docstrings_long_files_and_import_cycles(tmp_path):
     (tmp_path / "bench").mkdir()
     (pkg / "__init__.py").write_text('"""The package."""\n')
     (pkg / "sub" / "__init__.py").write_text("")
-    (pkg / "a.py").write_text('"""A.\n' + "more\n" * 11 + '"""\n\nfrom posereg import b\n')
+    (pkg / "a.py").write_text('"""A.\n' + "more\n" * 11 + '"""\n\nfrom posereg import b\n')  # 12 text lines
     (pkg / "b.py").write_text("from . import a\n\n\ndef f():\n    from posereg.sub.c import X\n")
     (pkg / "sub" / "c.py").write_text(
         "from typing import TYPE_CHECKING\n\nif TYPE_CHECKING:\n    from posereg import a\n\n\n"
@@ -51,7 +51,7 @@ def test_house_counts_docstrings_long_files_and_import_cycles(tmp_path):
     (tmp_path / "bench" / "big.py").write_text("x = 1\n" * 351)
     fig = house.figures(tmp_path)
     assert fig["docstrings_over_10"] == 1 and fig["docstrings_top10"] == [
-        {"file": "posereg/a.py", "lines": 13}
+        {"file": "posereg/a.py", "lines": 12}
     ]
     assert fig["bench_over_350"] == [{"file": "bench/big.py", "lines": 351}] and fig["posereg_over_400"] == []
     top, every = fig["import_cycles"]["module_level"], fig["import_cycles"]["all"]
