@@ -85,6 +85,19 @@ def make_clutter(work: Path, mode: Mode, seed: int) -> Path | None:
     return out
 
 
+def ycbv_symmetries(work: Path) -> Path | None:
+    """The shared YCB-V models' symmetries as ``posereg symmetries`` finds them (None without the models)."""
+    from posereg.geometry.symmetry import models_info_with_symmetries
+    from posereg.synth.writer import load_models
+
+    out = work / "ycbv-models_info-symmetries.json"
+    if out.is_file() or not (YCBV / "models").is_dir():
+        return out if out.is_file() else None
+    log("finding the YCB-V models' symmetries (posereg symmetries)")
+    write_json(out, models_info_with_symmetries(load_models(YCBV / "models")))
+    return out
+
+
 def make_cache(work: Path, synth: Path, seed: int) -> Path:
     from posereg.data.cache import save_cache
     from posereg.data.prepare import build_cache

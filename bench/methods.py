@@ -32,6 +32,24 @@ class Row:
     failures: int = 0
     scores: Scores | None = field(default=None, repr=False, compare=False)  # for the paired intervals
     error: str | None = None  # the method could not be built or run: the row says so, it is not dropped
+    csv: Path | None = None  # its results file and targets file, to score it again (rescore)
+    targets: Path | None = None
+
+
+def rescore(row: Row, ts: TestSet, models_info: Path) -> Row:
+    """``row``'s results scored again with another models_info.json (symmetry annotations). VSD does not
+    depend on them (it compares depth renders), so the row's own is kept and only the rest is recomputed."""
+    from posereg.bop import BopDataset
+    from posereg.metrics import evaluate
+
+    if row.error is not None or row.csv is None or not row.csv.is_file() or row.overall.get("vsd") is None:
+        return row
+    ds = BopDataset(ts.dataset.root, ts.dataset.name, models_info)
+    metrics = ("rot", "trans", "add", "mssd", "mspd")
+    scores = evaluate(read_results(row.csv), ds, ts.split, targets=row.targets, metrics=metrics)
+    overall = {**scores.overall, "vsd": row.overall["vsd"]}
+    overall["ar"] = (overall["vsd"] + overall["mssd"] + overall["mspd"]) / 3.0
+    return Row(row.method, overall, scores.n_targets, row.ms_per_instance, failures=row.failures)
 
 
 def _targets_file(ts: TestSet, images: set[tuple[int, int]] | None, path: Path) -> Path | None:
@@ -92,7 +110,16 @@ def run_method(name: str, ts: TestSet, ckpts: dict[str, Path], work: Path, seed:
     ests: list[Estimate] = read_results(csv) if csv.is_file() else []
     scores = evaluate(ests, ts.dataset, ts.split, targets=targets, method=name)
     ms = report.median_ms().get("total")
-    row = Row(name, scores.overall, scores.n_targets, ms, failures=len(report.failures), scores=scores)
+    row = Row(
+        name,
+        scores.overall,
+        scores.n_targets,
+        ms,
+        failures=len(report.failures),
+        scores=scores,
+        csv=csv,
+        targets=targets,
+    )
     if matches:
         row.pred_matches = statistics.mean(m for m, _ in matches)
         row.true_inliers = statistics.mean(i for _, i in matches)

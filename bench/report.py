@@ -89,6 +89,7 @@ def write_report(
     timing: dict[str, float | None],
     started: float,
     checkpoints: dict[str, Path] | None = None,
+    annotated: dict[str, list[Row]] | None = None,
 ) -> None:
     chosen = sections(mode, checkpoints)
     extras, speed = run_sections(chosen)
@@ -127,6 +128,20 @@ def write_report(
     for name, rows in tables.items():
         n = rows[0].n_targets if rows else 0
         parts += [f"## {name} — {n} targets", "", table(rows), ""]
+    for name, rows in (annotated or {}).items():
+        n = rows[0].n_targets if rows else 0
+        parts += [
+            f"## {name}, scored with symmetry annotations (not the headline) — {n} targets",
+            "",
+            "The same estimates as the table above, scored as if the models carried BOP's symmetry "
+            "annotations: those `posereg symmetries` finds on the shared meshes (2 % of the diameter), given "
+            "to the scoring as its models_info.json. The shared models carry none, so the table above, "
+            "scored without them, is the headline; this one shows how much of MSSD/MSPD's error is a turn "
+            "the shape cannot show (VSD does not depend on the annotations and is the same).",
+            "",
+            table(rows),
+            "",
+        ]
     if ablation:
         parts += [
             "## Ablations (paper Tables 4–5) — synthetic test split",
@@ -185,4 +200,11 @@ def write_report(
         }
         for name, rows in tables.items()
     }
-    write_json(path.with_suffix(".json"), {"commit": commit(), "mode": mode.name, "tables": figures})
+    symmetric = {
+        name: {r.method: {**r.overall, "n_targets": r.n_targets} for r in rows}
+        for name, rows in (annotated or {}).items()
+    }
+    write_json(
+        path.with_suffix(".json"),
+        {"commit": commit(), "mode": mode.name, "tables": figures, "tables_with_symmetries": symmetric},
+    )

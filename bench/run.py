@@ -21,8 +21,16 @@ from pathlib import Path
 
 import torch
 
-from bench.inputs import TestSet, make_cache, make_clutter, make_synth, merged_models, test_sets
-from bench.methods import Row, fmt, run_method
+from bench.inputs import (
+    TestSet,
+    make_cache,
+    make_clutter,
+    make_synth,
+    merged_models,
+    test_sets,
+    ycbv_symmetries,
+)
+from bench.methods import Row, fmt, rescore, run_method
 from bench.modes import (
     ABLATION_ROWS,
     CLASSICAL_ROWS,
@@ -43,6 +51,7 @@ from bench.modes import (
 from bench.report import COLS, commit, machine, table, write_report
 from bench.targets import targets_met
 from bench.training import train_networks
+from posereg.methods.registry import CLASSICAL
 
 __all__ = [  # the benchmark's names, importable from here as before the split (tests, bench scripts)
     "ABLATION_ROWS",
@@ -122,8 +131,9 @@ def main(argv: list[str] | None = None) -> int:
             ckpts[name], train_info[name] = best, summary
 
     tables: dict[str, list[Row]] = {}
+    annotated: dict[str, list[Row]] = {}
     timing: dict[str, float | None] = {}
-    classical = {"icp", "fgr", "ransac", "ppf"}
+    classical = set(CLASSICAL)
     names = [n for n in (*CLASSICAL_ROWS, *LEARNED_ROWS) if n.removesuffix("+icp") in classical | set(ckpts)]
     names.insert(names.index("ppf+icp") + 1, NO_NETWORK_ROW)
     sets = test_sets(work, synth, mode)
@@ -136,6 +146,9 @@ def main(argv: list[str] | None = None) -> int:
             if ts.dataset.name == "ycbv":
                 timing[name] = row.ms_per_instance
         tables[ts.name] = rows
+        sym = ycbv_symmetries(work) if ts.dataset.name == "ycbv" else None
+        if sym is not None:  # the same estimates, scored as if the models carried BOP's annotations
+            annotated[ts.name] = [rescore(r, ts, sym) for r in rows]
     ablation: list[Row] = []
     log("ablations")
     held_out = next(ts for ts in sets if ts.name.startswith("Synthetic (held-out"))
@@ -152,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
         ("--quick", "--out", "work/BENCHMARKS.quick.md"): "make bench-quick",
     }
     cmd = make.get(tuple(argv)) or " ".join(["python -m bench.run", *argv])
-    write_report(args.out, cmd, mode, tables, ablation, train_info, timing, t0, ckpts)
+    write_report(args.out, cmd, mode, tables, ablation, train_info, timing, t0, ckpts, annotated)
     log(f"wrote {args.out} in {(time.perf_counter() - t0) / 60:.1f} min")
     return 0
 

@@ -37,7 +37,7 @@ def symmetries(
     import time
 
     from posereg.fsutil import write_json
-    from posereg.geometry.symmetry import find_symmetries
+    from posereg.geometry.symmetry import Symmetries, models_info_with_symmetries
     from posereg.synth.writer import load_models
 
     if not 0.0 < tolerance < 0.5:
@@ -53,14 +53,13 @@ def symmetries(
     table = Table(title=f"symmetries of {models_dir} (tolerance {tolerance:g} × diameter)")
     for col in ("obj_id", "continuous axes", "discrete", "ms"):
         table.add_column(col, justify="right")
-    info: dict[str, dict] = {}
     t0 = time.perf_counter()
-    for m in models:
-        found = find_symmetries(m.vertices, m.faces, tolerance, samples)
-        entry = {k: v for k, v in m.info.items() if not k.startswith("symmetries_")}
-        info[str(m.obj_id)] = {**entry, **found.models_info()}
+
+    def row(obj_id: int, found: Symmetries) -> None:
         axes = ", ".join("[" + " ".join(f"{v:+.2f}" for v in c["axis"]) + "]" for c in found.continuous)
-        table.add_row(str(m.obj_id), axes or "–", str(len(found.discrete)), f"{1000 * found.seconds:.0f}")
+        table.add_row(str(obj_id), axes or "–", str(len(found.discrete)), f"{1000 * found.seconds:.0f}")
+
+    info = models_info_with_symmetries(models, tolerance, samples, on_model=row)
     write_json(out, info)
     console.print(table)
     console.print(f"wrote {out} ({len(models)} models, {time.perf_counter() - t0:.1f} s)", highlight=False)

@@ -13,6 +13,7 @@ covers, as in BOP's files (a cylinder: one continuous axis plus one 180° flip).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -165,6 +166,27 @@ def _closure(gens: list[np.ndarray], ok, limit: int = 64) -> list[np.ndarray]:
         group.append(T)
         frontier += [T @ G for G in group] + [G @ T for G in group]
     return group[1:]
+
+
+def models_info_with_symmetries(
+    models: Sequence,
+    tolerance: float = TOLERANCE,
+    n_samples: int = 3000,
+    on_model: Callable[[int, Symmetries], None] | None = None,
+) -> dict[str, dict]:
+    """A models_info.json (obj_id → entry) whose symmetry fields are what :func:`find_symmetries` finds.
+
+    models: objects with ``obj_id``, ``vertices`` (V, 3) mm, ``faces`` and ``info`` (their models_info entry,
+    kept but for its symmetries), e.g. :func:`posereg.synth.writer.load_models`'s. ``on_model(obj_id, found)``
+    is called after each model (progress, a table)."""
+    info: dict[str, dict] = {}
+    for m in models:
+        found = find_symmetries(m.vertices, m.faces, tolerance, n_samples)
+        entry = {k: v for k, v in m.info.items() if not k.startswith("symmetries_")}
+        info[str(m.obj_id)] = {**entry, **found.models_info()}
+        if on_model is not None:
+            on_model(m.obj_id, found)
+    return info
 
 
 def find_symmetries(
