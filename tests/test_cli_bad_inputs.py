@@ -16,26 +16,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 from helpers_pairs import make_cache
-from test_cli_register import R_GT, T_GT, K
+from test_cli_register import R_GT, T_GT, K, drill_view
 from test_pipeline import write_tiny_bop
 
 from posereg.bop import io
 from posereg.bop.results import HEADER
 from posereg.cli import main
 from posereg.data.cache import save_cache
-from posereg.geometry.render import DepthRenderer
-from posereg.synth.objects import make_object
-
-W, H = 640, 480
 
 
 @pytest.fixture(scope="module")
 def ctx(tmp_path_factory) -> dict[str, Path]:
     """Files shared by every case: a register frame, a tiny BOP root, a training cache."""
     d = tmp_path_factory.mktemp("bad")
-    mesh = make_object("drill", 200.0, np.random.default_rng(1))
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    depth, label = DepthRenderer(K, W, H).render([(V, F)], [(R_GT, T_GT)])
+    V, F, depth, label = drill_view()
     io.write_depth(d / "depth.png", depth, 0.1)
     io.write_mask(d / "mask.png", label == 0)
     io.write_model_ply(d / "model.ply", V, F)

@@ -21,13 +21,18 @@ T_GT = np.array([30.0, -20.0, 700.0])
 KARG = "572.4114,573.57043,325.2611,242.04899"
 
 
+def drill_view() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The test drill (vertices, faces, mm) rendered at (R_GT, T_GT): depth (H, W) mm and labels (H, W)."""
+    mesh = make_object("drill", 200.0, np.random.default_rng(1))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    return V, F, *DepthRenderer(K, W, H).render([(V, F)], [(R_GT, T_GT)])
+
+
 @pytest.fixture(scope="module")
 def frame(tmp_path_factory) -> dict[str, Path]:
     """depth (0.1 mm units), mask, model, camera JSON and RGB of one rendered drill."""
     d = tmp_path_factory.mktemp("frame")
-    mesh = make_object("drill", 200.0, np.random.default_rng(1))
-    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
-    depth, label = DepthRenderer(K, W, H).render([(V, F)], [(R_GT, T_GT)])
+    V, F, depth, label = drill_view()
     files = {
         "depth": d / "depth.png",
         "mask": d / "mask.png",
@@ -51,6 +56,11 @@ def run(args: list) -> int:
 
 def base_args(f: dict[str, Path]) -> list:
     return ["register", f["depth"], f["mask"], f["model"]]
+
+
+def camera_args(f: dict[str, Path]) -> list:
+    """base_args with the intrinsics and depth scale given on the command line."""
+    return [*base_args(f), "--K", KARG, "--depth-scale", 0.1]
 
 
 def test_ransac_icp_from_no_init_recovers_the_pose(frame, tmp_path, capsys):
@@ -82,11 +92,7 @@ def test_icp_from_a_near_init_recovers_the_pose(frame, tmp_path, capsys):
     out = tmp_path / "pose.json"
     rc = run(
         [
-            *base_args(frame),
-            "--K",
-            KARG,
-            "--depth-scale",
-            0.1,
+            *camera_args(frame),
             "--method",
             "icp",
             "--init",
@@ -245,11 +251,7 @@ def test_learned_method_runs_from_a_checkpoint(frame, tmp_path, capsys):
     out = tmp_path / "pose.json"
     rc = run(
         [
-            *base_args(frame),
-            "--K",
-            KARG,
-            "--depth-scale",
-            0.1,
+            *camera_args(frame),
             "--method",
             "dcp-mn",
             "--checkpoint",

@@ -4,6 +4,14 @@ from __future__ import annotations
 
 import typer
 from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TextColumn,
+    TimeElapsedColumn,
+    TimeRemainingColumn,
+)
 
 app = typer.Typer(
     name="posereg",
@@ -14,3 +22,16 @@ app = typer.Typer(
 )
 console = Console()
 err_console = Console(stderr=True)
+
+
+def progress_bar(label: str, *, info: bool = False, remaining: bool = False, **kw) -> Progress:
+    """Every command's progress bar: ``label`` (rich markup; ``{task.description}`` for the task's), bar,
+    done / total, the task's ``info`` field when asked, elapsed and optionally remaining time. ``kw`` go to
+    :class:`rich.progress.Progress` (console: stdout unless given)."""
+    columns = [TextColumn(label), BarColumn(), MofNCompleteColumn()]
+    if info:
+        columns.append(TextColumn("{task.fields[info]}"))
+    columns.append(TimeElapsedColumn())
+    if remaining:
+        columns.append(TimeRemainingColumn())
+    return Progress(*columns, **{"console": console, **kw})

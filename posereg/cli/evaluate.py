@@ -6,10 +6,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
 from posereg.bop.results import read_text
-from posereg.cli.app import app, console, err_console
+from posereg.cli.app import app, console, err_console, progress_bar
 from posereg.errors import PoseregError
 from posereg.fsutil import check_output_dir
 from posereg.metrics.bootstrap import DRAWS, Interval, ar_difference, ar_interval
@@ -144,14 +143,7 @@ def evaluate_cmd(
     ds = BopDataset(root, dataset, models_info)
     all_scores: list[Scores] = []
     for path in results:
-        with Progress(
-            TextColumn(f"[bold]{path.name}[/]"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TimeElapsedColumn(),
-            console=err_console,
-            transient=True,
-        ) as bar:
+        with progress_bar(f"[bold]{path.name}[/]", console=err_console, transient=True) as bar:
             task = bar.add_task("images", total=None)
             s = evaluate(
                 path,

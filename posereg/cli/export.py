@@ -17,19 +17,11 @@ from collections import Counter
 from pathlib import Path
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
 from posereg.bop import io
 from posereg.cli import method_options as mo
-from posereg.cli.app import app, console
+from posereg.cli.app import app, console, progress_bar
 from posereg.errors import input_error
 from posereg.fsutil import check_output, check_output_dir, write_json
 from posereg.methods.base import RegistrationMethod
@@ -150,14 +142,7 @@ def bop_export(
     if folder:
         out_csv = out_csv / method_file_name(meth.name, ds.name, split)
 
-    columns = (
-        TextColumn("[bold]{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-    )
-    with Progress(*columns, console=console, transient=False) as bar:
+    with progress_bar("[bold]{task.description}", remaining=True, transient=False) as bar:
         task = bar.add_task(f"{meth.name} on {ds.name}/{split}", total=None)
 
         def progress(done: int, total: int) -> None:

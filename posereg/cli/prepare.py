@@ -15,10 +15,10 @@ from collections.abc import Callable
 from pathlib import Path
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.progress import Progress
 from rich.table import Table
 
-from posereg.cli.app import app, console
+from posereg.cli.app import app, console, progress_bar
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
 
@@ -36,13 +36,7 @@ _CACHE_ONLY = ("--split", "--workers", "--n-source", "--n-target", "--voxel", "-
 
 
 def _progress() -> Progress:
-    return Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeElapsedColumn(),
-        console=console,
-    )
+    return progress_bar("{task.description}")
 
 
 def _callback(bar: Progress, task) -> Callable[[int, int], None]:

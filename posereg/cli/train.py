@@ -15,17 +15,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
 from rich.table import Table
 
-from posereg.cli.app import app, console
+from posereg.cli.app import app, console, progress_bar
 from posereg.errors import input_error
 
 if TYPE_CHECKING:
@@ -218,16 +210,7 @@ def train(
     else:
         source = _online(render or [], 1024 if procedural is None else procedural, symmetries or [])
     check_cache = _check_data(check, out, config.model.n_target, seed) if check is not None else None
-    progress = Progress(
-        TextColumn("[bold]train[/]"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TextColumn("{task.fields[info]}"),
-        TimeElapsedColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        disable=not main_rank,
-    )
+    progress = progress_bar("[bold]train[/]", info=True, remaining=True, disable=not main_rank)
     with progress:
         task = progress.add_task("train", total=config.iterations, info="")
 

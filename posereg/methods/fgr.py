@@ -9,7 +9,7 @@ import numpy as np
 from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.global_features import FPFHParams, ModelFeatureCache, scene_features
+from posereg.methods.global_features import FPFHParams, ModelFeatureCache
 from posereg.methods.ransac import result_of
 
 _REG = o3d.pipelines.registration
@@ -47,9 +47,7 @@ class FGRMethod(RegistrationMethod):
         view: View | None = None,
     ) -> RegistrationResult:
         """Global: ``init`` is ignored."""
-        t0 = time.perf_counter()
-        scene = scene_features(target, model.diameter, self.features.params)
-        src = self.features.get(model, scene.voxel)
+        scene, src, t_features = self.features.pair(model, target)
         t1 = time.perf_counter()
         dist = self.distance_rel * scene.voxel
         option = _REG.FastGlobalRegistrationOption(
@@ -65,4 +63,4 @@ class FGRMethod(RegistrationMethod):
         # FGR leaves fitness/correspondences empty: evaluate the pose at the inlier distance.
         ev = _REG.evaluate_registration(scene.pcd, src.pcd, dist, res.transformation)
         t2 = time.perf_counter()
-        return result_of(res.transformation, ev, scene, src, {"features": t1 - t0, "register": t2 - t1})
+        return result_of(res.transformation, ev, scene, src, {"features": t_features, "register": t2 - t1})

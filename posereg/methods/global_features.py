@@ -11,6 +11,7 @@ the network, ~7–14 mm apart).
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -86,3 +87,10 @@ class ModelFeatureCache:
             pcd = surface_cloud(model, voxel, p.n_samples, p.seed)
             self._cache[key] = Featured(pcd, compute_fpfh(pcd, voxel, p), voxel)
         return self._cache[key]
+
+    def pair(self, model: ObjectModel, target: np.ndarray) -> tuple[Featured, Featured, float]:
+        """The target's and the model's features at the target's voxel, and the seconds they took: what a
+        global method (FGR, RANSAC) matches."""
+        t0 = time.perf_counter()
+        scene = scene_features(target, model.diameter, self.params)
+        return scene, self.get(model, scene.voxel), time.perf_counter() - t0

@@ -15,7 +15,7 @@ from posereg._open3d import o3d
 from posereg.bop.types import ObjectModel
 from posereg.geometry.surface import invert
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
-from posereg.methods.global_features import Featured, FPFHParams, ModelFeatureCache, scene_features
+from posereg.methods.global_features import Featured, FPFHParams, ModelFeatureCache
 
 _REG = o3d.pipelines.registration
 
@@ -73,9 +73,7 @@ class RANSACMethod(RegistrationMethod):
         view: View | None = None,
     ) -> RegistrationResult:
         """Global: ``init`` is ignored."""
-        t0 = time.perf_counter()
-        scene = scene_features(target, model.diameter, self.features.params)
-        src = self.features.get(model, scene.voxel)
+        scene, src, t_features = self.features.pair(model, target)
         t1 = time.perf_counter()
         dist = self.distance_rel * scene.voxel
         o3d.utility.random.seed(self.seed)
@@ -95,4 +93,4 @@ class RANSACMethod(RegistrationMethod):
             _REG.RANSACConvergenceCriteria(self.max_iterations, self.confidence),
         )
         t2 = time.perf_counter()
-        return result_of(res.transformation, res, scene, src, {"features": t1 - t0, "register": t2 - t1})
+        return result_of(res.transformation, res, scene, src, {"features": t_features, "register": t2 - t1})
