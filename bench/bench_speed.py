@@ -36,8 +36,8 @@ def paper_checkpoint(folder: Path) -> Path:
     """A paper-size DCP-MN with random weights (torch seed 0), for timing."""
     import torch
 
+    from posereg.models.build import build_model
     from posereg.models.config import ModelConfig
-    from posereg.models.dcp import build_model
     from posereg.training.checkpoint import save_checkpoint
 
     torch.manual_seed(0)

@@ -238,8 +238,8 @@ def test_learned_method_runs_from_a_checkpoint(frame, tmp_path, capsys):
     pytest.importorskip("posereg.methods.learned")
     import torch
 
+    from posereg.models.build import build_model
     from posereg.models.config import ModelConfig
-    from posereg.models.dcp import build_model
     from posereg.training.checkpoint import save_checkpoint
 
     torch.manual_seed(0)

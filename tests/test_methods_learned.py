@@ -15,7 +15,7 @@ from posereg.geometry.transforms import (
     rotation_error_deg,
 )
 from posereg.methods.learned import LearnedMethod
-from posereg.models.dcp import build_model
+from posereg.models.build import build_model
 from posereg.models.prediction import Prediction
 from posereg.training import make_config, save_checkpoint
 

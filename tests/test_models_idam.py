@@ -9,8 +9,8 @@ import torch.nn.functional as F
 
 from posereg.data.assignment import gt_assignment
 from posereg.geometry.transforms import random_rotation
+from posereg.models.build import build_model
 from posereg.models.config import ModelConfig
-from posereg.models.dcp import build_model
 from posereg.models.idam import (
     IDAMNet,
     SimilarityCNN,

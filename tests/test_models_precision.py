@@ -4,8 +4,8 @@ import pytest
 import torch
 
 from posereg.errors import PoseregError
+from posereg.models.build import build_model
 from posereg.models.config import ModelConfig
-from posereg.models.dcp import build_model
 from posereg.models.precision import resolve_precision, set_inference_precision
 
 CFG = ModelConfig(n_source=64, n_target=48, k=8, widths=(16, 16, 32, 32), emb_dims=32, heads=2, ff_dims=64)

@@ -15,8 +15,8 @@ from torch import nn
 
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import atomic_write
+from posereg.models.build import build_model
 from posereg.models.config import ModelConfig
-from posereg.models.dcp import build_model
 
 FORMAT = "posereg-checkpoint"
 VERSION = 1

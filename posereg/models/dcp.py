@@ -11,7 +11,7 @@ import math
 import torch
 from torch import nn
 
-from posereg.models.config import IDAM_TYPES, ModelConfig
+from posereg.models.config import ModelConfig
 from posereg.models.dgcnn import DGCNN
 from posereg.models.kabsch import weighted_kabsch
 from posereg.models.prediction import Prediction
@@ -85,14 +85,3 @@ class DCPNet(nn.Module):
         matches = [torch.stack([src_idx[b][keep[b]], tgt_idx[keep[b]]], dim=1) for b in range(len(keep))]
         confidence = (prob * keep).sum(1) / target.shape[1]  # (B,)
         return Prediction(R=R, t=t, matches=matches, confidence=confidence)
-
-
-def build_model(config: ModelConfig) -> nn.Module:
-    """The network for ``config.model``."""
-    if config.model == "dcp-mn":
-        return DCPNet(config)
-    if config.model in IDAM_TYPES:
-        from posereg.models.idam import IDAMNet  # lazy: IDAM(FPFH) loads Open3D
-
-        return IDAMNet(config)
-    raise ValueError(f"no network for model type {config.model!r}")

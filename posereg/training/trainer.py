@@ -31,7 +31,8 @@ from posereg.errors import PoseregError, input_error
 from posereg.fsutil import write_json
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.losses import choose_symmetry, nll_loss, svd_loss
-from posereg.models.dcp import build_model, matches_from_log_assignment, pose_from_matches
+from posereg.models.build import build_model
+from posereg.models.dcp import matches_from_log_assignment, pose_from_matches
 from posereg.models.device import resolve_device
 from posereg.training import idam as idam_training
 from posereg.training.checkpoint import read_checkpoint, save_checkpoint
