@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -163,19 +164,20 @@ def train(
     if max_seconds is not None and not max_seconds > 0:
         raise PoseregError(f"the time limit must be > 0 seconds, got {max_seconds}")
     with claim(run_dir, resume) if dist_from_env().main else contextlib.nullcontext():
-        trainer = Trainer(
-            data,
-            config,
-            run_dir,
-            device=device,
-            resume=resume,
-            init=init,
-            workers=workers,
-            max_seconds=max_seconds,
-            callback=callback,
-            check=check,
-        )
-        return trainer.run()
+        options = TrainOptions(device, resume, init, workers, max_seconds, callback, check)
+        return Trainer(data, config, run_dir, options).run()
+
+
+class TrainOptions(NamedTuple):
+    """How :func:`train` runs (its keyword arguments, documented there)."""
+
+    device: str = "auto"
+    resume: bool = False
+    init: str | Path | None = None
+    workers: int = 0
+    max_seconds: float | None = None
+    callback: Callable[[dict], None] | None = None
+    check: PairCache | None = None
 
 
 class Trainer:
@@ -188,24 +190,17 @@ class Trainer:
         data: PairCache | OnlineData,
         config: TrainConfig,
         run_dir: str | Path,
-        *,
-        device: str = "auto",
-        resume: bool = False,
-        init: str | Path | None = None,
-        workers: int = 0,
-        max_seconds: float | None = None,
-        callback: Callable[[dict], None] | None = None,
-        check: PairCache | None = None,
+        options: TrainOptions = TrainOptions(),
     ):
         self.data, self.run_dir = data, Path(run_dir)
-        self.max_seconds, self.callback = max_seconds, callback
+        self.max_seconds, self.callback = options.max_seconds, options.callback
         self.dinfo = dist_from_env()
-        self.dev = self._setup_device(device)
+        self.dev = self._setup_device(options.device)
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
-        self.config, ckpt = self._resumed_config(config, resume)
+        self.config, ckpt = self._resumed_config(config, options.resume)
         self._setup_model()
-        self._restore(ckpt, init)
-        self._setup_data(workers, check)
+        self._restore(ckpt, options.init)
+        self._setup_data(options.workers, options.check)
         self._setup_log(resumed=ckpt is not None)
 
     # --- setup ------------------------------------------------------------------------------------
