@@ -20,6 +20,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from bench.house import cyclic_groups
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -94,39 +96,10 @@ def import_graph(package_dir: Path) -> dict[str, set[str]]:
 
 
 def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
-    """One cycle (a → … → a) per strongly connected component with more than one module (Tarjan)."""
-    index: dict[str, int] = {}
-    low: dict[str, int] = {}
-    stack: list[str] = []
-    on_stack: set[str] = set()
-    components: list[set[str]] = []
-
-    def visit(v: str) -> None:
-        index[v] = low[v] = len(index)
-        stack.append(v)
-        on_stack.add(v)
-        for w in sorted(graph.get(v, ())):
-            if w not in index:
-                visit(w)
-                low[v] = min(low[v], low[w])
-            elif w in on_stack:
-                low[v] = min(low[v], index[w])
-        if low[v] == index[v]:
-            comp = set()
-            while True:
-                w = stack.pop()
-                on_stack.discard(w)
-                comp.add(w)
-                if w == v:
-                    break
-            if len(comp) > 1:
-                components.append(comp)
-
-    for v in sorted(graph):
-        if v not in index:
-            visit(v)
+    """One cycle (a → … → a) per strongly connected component with more than one module."""
     out = []
-    for comp in components:  # breadth first from the component's first module back to it: a shortest cycle
+    for group in cyclic_groups(graph):  # breadth first from its first module back to it: a shortest cycle
+        comp = set(group)
         start = min(comp)
         parent: dict[str, str] = {}
         frontier = [start]

@@ -109,17 +109,23 @@ def with_assignment(
     )
     item["src_to_tgt"], item["tgt_to_src"] = s2t[0], t2s[0]  # (M,), (N,)
     if symmetries is not None:
-        S = torch.from_numpy(np.asarray(symmetries, dtype=np.float32))  # (K, 4, 4)
-        K = len(S)
-        R = item["R"][None] @ S[:, :3, :3]  # (K, 3, 3): x ↦ R (S x + s) + t
-        t = S[:, :3, 3] @ item["R"].T + item["t"]  # (K, 3)
+        # padding repeats the identity: assign each distinct transform once
+        distinct, which = np.unique(
+            np.asarray(symmetries, np.float32).reshape(len(symmetries), 16), axis=0, return_inverse=True
+        )
+        S = torch.from_numpy(distinct.reshape(-1, 4, 4))  # (U, 4, 4)
+        U = len(S)
+        R = item["R"][None] @ S[:, :3, :3]  # (U, 3, 3): x ↦ R (S x + s) + t
+        t = S[:, :3, 3] @ item["R"].T + item["t"]  # (U, 3)
         s2t, t2s = gt_assignment(
-            item["source"][None].expand(K, -1, -1),
-            item["target"][None].expand(K, -1, -1),
+            item["source"][None].expand(U, -1, -1),
+            item["target"][None].expand(U, -1, -1),
             R,
             t,
             assign_ratio * item["diameter"],
         )
+        idx = torch.from_numpy(np.asarray(which).reshape(-1))  # (K,) each candidate's distinct transform
+        s2t, t2s, R = s2t[idx], t2s[idx], R[idx]
         item["sym_src_to_tgt"], item["sym_tgt_to_src"], item["sym_R"] = s2t, t2s, R
     item["seed"] = torch.tensor(int(rng.integers(1 << 62)), dtype=torch.long)
     return item
