@@ -90,3 +90,25 @@ def test_no_matches_fall_back_to_centroid_alignment():
     R, t = pose_from_matches(x, y, torch.zeros(2, 8, dtype=torch.long), keep)
     assert torch.allclose(R, torch.eye(3).expand(2, 3, 3))
     assert torch.allclose(t, y.mean(1) - x.mean(1), atol=1e-6)
+
+
+def test_shipped_network_gives_the_same_poses_with_a_shared_target():
+    """The 24 hypotheses of a pair with one target tensor (what sees the target alone runs once) give the
+    poses of 24 repeated targets, within 0.2°."""
+    from posereg.methods.base import hypothesis_rotations
+    from posereg.models.checkpoint import load_checkpoint
+    from posereg.weights import shipped_checkpoint
+
+    net, _, _ = load_checkpoint(shipped_checkpoint("dcp-mn"), torch.device("cpu"))
+    g = torch.Generator().manual_seed(0)
+    src = torch.rand(1, 192, 3, generator=g) * torch.tensor([0.1, 0.05, 0.03])  # (1, M, 3) a flat box, m
+    R0 = torch.tensor(random_rotation(np.random.default_rng(0)), dtype=torch.float32)
+    tgt = (src[:, :144] @ R0.T + torch.tensor([0.02, -0.01, 0.6])).contiguous()  # (1, N, 3) seen part
+    G = torch.tensor(hypothesis_rotations(24), dtype=torch.float32)  # (24, 3, 3)
+    rot = src.expand(24, -1, -1) @ G.transpose(1, 2)  # (24, M, 3)
+    shared = net.predict(rot, tgt)
+    copies = net.predict(rot, tgt.expand(24, -1, -1).contiguous())
+    pairs = zip(shared.R.double().numpy(), copies.R.double().numpy(), strict=True)
+    err = [rotation_error_deg(a, b) for a, b in pairs]
+    assert max(err) < 0.2
+    assert torch.allclose(shared.t, copies.t, atol=1e-3)

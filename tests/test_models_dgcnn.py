@@ -112,3 +112,34 @@ def test_inference_layers_equal_the_training_form():
     with torch.inference_mode():
         fx, fy = net(src, tgt)
     assert torch.allclose(fx, ref_x.detach(), atol=1e-5) and torch.allclose(fy, ref_y.detach(), atol=1e-5)
+
+
+def _rotations(n: int) -> torch.Tensor:
+    """n random rotations (QR of Gaussian matrices, det +1)."""
+    q, r = torch.linalg.qr(torch.randn(n, 3, 3))
+    q = q * torch.sign(torch.diagonal(r, dim1=1, dim2=2))[:, None, :]
+    return q * torch.det(q)[:, None, None]
+
+
+def test_a_target_shared_by_rotated_sources_equals_its_copies():
+    """A pair's hypotheses: one target for H rotated sources gives every copy's features (MN's β cancels in
+    the per-sample BatchNorm up to its ε), also for the BatchNorm ablation; training refuses it."""
+    torch.manual_seed(0)
+    src, tgt = torch.randn(2, 40, 3) * 0.05, torch.randn(2, 30, 3) * 0.04 + 0.5
+    H = 5
+    rot_src = src.repeat_interleave(H, 0) @ _rotations(2 * H).transpose(1, 2)  # (10, 40, 3)
+    for norm in ("mn", "batch"):
+        net = DGCNN(ModelConfig(**CFG, norm=norm)).eval()
+        with torch.inference_mode():
+            fx, fy = net(rot_src, tgt.repeat_interleave(H, 0))  # (10, d, 40), (10, d, 30)
+            fx_s, fy_s = net(rot_src, tgt)  # (10, d, 40), (2, d, 30)
+        assert fy_s.shape[0] == 2
+        assert torch.allclose(fx, fx_s, atol=1e-4)
+        assert torch.allclose(fy.view(2, H, *fy.shape[1:]), fy_s[:, None].expand(-1, H, -1, -1), atol=1e-3)
+    net.train()
+    try:
+        net(rot_src, tgt)
+    except ValueError:
+        pass
+    else:
+        raise AssertionError("training with a shared target must be refused")

@@ -39,3 +39,15 @@ def test_attention_equals_torch_multihead_attention():
     q, kv = torch.randn(2, 7, 16), torch.randn(2, 5, 16)
     expected = ref(q, kv, kv, need_weights=False)[0]  # (2, 7, 16)
     assert torch.allclose(att(q, kv), expected, atol=1e-6)
+
+
+def test_a_target_shared_by_several_sources_equals_its_copies():
+    """fy (B/H, d, N) shared by H consecutive sources = the same fy repeated H times."""
+    torch.manual_seed(0)
+    tr = Transformer(CFG).eval()
+    fx, fy = torch.randn(6, 16, 12), torch.randn(2, 16, 9)
+    with torch.inference_mode():
+        ox, oy = tr(fx, fy.repeat_interleave(3, 0))
+        ox_s, oy_s = tr(fx, fy)
+    assert ox_s.shape == ox.shape and oy_s.shape == oy.shape
+    assert torch.allclose(ox, ox_s, atol=1e-5) and torch.allclose(oy, oy_s, atol=1e-5)

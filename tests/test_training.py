@@ -91,6 +91,21 @@ def test_init_starts_a_new_run_from_another_checkpoints_weights(cache, tmp_path)
         train(cache, wider, tmp_path / "d", device="cpu", init=tmp_path / "a" / "last.pt")
 
 
+def test_rotation_start_keeps_a_fine_tune_at_the_final_angle():
+    """--rotation-start: at or above the preset's end, the end from step 0; below it, the ramp from there."""
+    from posereg.data.augment import RotationSchedule
+
+    long = make_config("long").rotation
+    assert (long.start, long.end) == (30.0, 70.0) and long.at(0) == 30.0
+    assert make_config("long", rotation_start=70.0).rotation == RotationSchedule(70.0, 70.0, 0)
+    assert make_config("long", rotation_start=90.0).rotation.at(0) == 90.0
+    r = make_config("long", rotation_start=50.0).rotation
+    assert r.at(0) == 50.0 and r.at(long.ramp_steps // 2) == 60.0 and r.at(10**6) == 70.0
+    for bad in (0.0, -5.0, 181.0):
+        with pytest.raises(PoseregError, match="rotation start"):
+            make_config("long", rotation_start=bad)
+
+
 def test_non_finite_steps_are_skipped_counted_and_never_saved(cache, tmp_path, monkeypatch):
     real = trainer_mod.compute_loss
     calls = {"n": 0}

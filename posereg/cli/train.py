@@ -157,6 +157,11 @@ def train(
     ),
     lr: float = typer.Option(None, "--lr", help="Override the preset's learning rate."),
     lr_schedule: str = typer.Option(None, "--lr-schedule", help="constant | cosine (to 5 % at the end)."),
+    rotation_start: float = typer.Option(
+        None,
+        "--rotation-start",
+        help="The rotation curriculum's first angle, degrees (with --init: the preset's end, no ramp).",
+    ),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda."),
     seed: int = typer.Option(0, "--seed", help="Seed (weights, data stream, validation split)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
@@ -195,6 +200,7 @@ def train(
         seed=seed,
         fpfh_radii=radii,
         lr_schedule=lr_schedule,
+        rotation_start=rotation_start,
     )
     main_rank = int(os.environ.get("RANK", "0")) == 0
     if (data is not None) == bool(render or online):

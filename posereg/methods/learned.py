@@ -213,44 +213,54 @@ class LearnedMethod(RegistrationMethod):
         )
 
     def _run_network(self, pairs: Sequence[_Pair]) -> tuple[list[list[Hypothesis]], float]:
-        """Every (pair, rotation) through the network, ``batch_size`` at a time → per pair its hypotheses
-        in rotation order, and the seconds spent in the network."""
-        jobs = [(p, G) for p, pair in enumerate(pairs) for G in pair.rotations]  # (pair, hypothesis rotation)
-        out: list[list[Hypothesis]] = [[] for _ in pairs]
+        """Every (pair, rotation) through the network, whole pairs at a time, ``batch_size`` (pair, rotation)
+        jobs or one pair per pass → per pair its hypotheses in rotation order, and the network's seconds.
+
+        A pass holds pairs with the same number of rotations, so each target is shared by its pair's
+        hypotheses (the network runs what sees the target alone once) and every pair's answer is the same
+        alone or in any batch."""
+        out: list[list[Hypothesis]] = []
         net_time = 0.0
-        for c in range(0, len(jobs), self.batch_size):
-            chunk = jobs[c : c + self.batch_size]
-            hypotheses, seconds = self._forward(pairs, chunk)
+        start = 0
+        while start < len(pairs):
+            H = len(pairs[start].rotations)
+            end = start + 1
+            while (
+                end < len(pairs)
+                and len(pairs[end].rotations) == H
+                and (end - start + 1) * H <= self.batch_size
+            ):
+                end += 1
+            hypotheses, seconds = self._forward(pairs[start:end])
             net_time += seconds
-            for (p, _), h in zip(chunk, hypotheses, strict=True):
-                out[p].append(h)
+            out += [hypotheses[i * H : (i + 1) * H] for i in range(end - start)]
+            start = end
         return out, net_time
 
-    def _forward(
-        self, pairs: Sequence[_Pair], chunk: Sequence[tuple[int, np.ndarray]]
-    ) -> tuple[list[Hypothesis], float]:
-        """One batched forward pass of (pair index, rotation G) jobs → a :class:`Hypothesis` per job and the
-        network's seconds."""
+    def _forward(self, pairs: Sequence[_Pair]) -> tuple[list[Hypothesis], float]:
+        """One batched forward pass of P pairs with H rotations each → P·H :class:`Hypothesis` (pair-major)
+        and the network's seconds."""
         dev, dt = self.device, torch.float32
-        G = torch.tensor(np.stack([g for _, g in chunk]), dtype=dt, device=dev)  # (B, 3, 3)
-        X = torch.tensor(np.stack([pairs[p].source_m for p, _ in chunk]), dtype=dt, device=dev)  # (B, M, 3)
-        Y = torch.tensor(np.stack([pairs[p].target_m for p, _ in chunk]), dtype=dt, device=dev)  # (B, N, 3)
-        tau = torch.tensor([pairs[p].tau_m for p, _ in chunk], dtype=dt, device=dev)  # (B,)
-        Xg = X @ G.transpose(1, 2)  # (B, M, 3) source under each hypothesis
+        P, H = len(pairs), len(pairs[0].rotations)
+        G = torch.tensor(np.concatenate([p.rotations for p in pairs]), dtype=dt, device=dev)  # (P·H, 3, 3)
+        X = torch.tensor(np.stack([p.source_m for p in pairs]), dtype=dt, device=dev)  # (P, M, 3)
+        Y = torch.tensor(np.stack([p.target_m for p in pairs]), dtype=dt, device=dev)  # (P, N, 3)
+        tau = torch.tensor([p.tau_m for p in pairs], dtype=dt, device=dev).repeat_interleave(H)  # (P·H,)
+        Xg = X.repeat_interleave(H, dim=0) @ G.transpose(1, 2)  # (P·H, M, 3) source under each hypothesis
         t0 = time.perf_counter()
         with torch.inference_mode(), torch_threads(self.threads):
-            pred = self.model.predict(Xg, Y)
+            pred = self.model.predict(Xg, Y)  # Y shared by each pair's H hypotheses
             seconds = time.perf_counter() - t0
-            fit = fitness(Xg, Y, pred.R, pred.t, tau).cpu().numpy()  # (B,)
-        R = (pred.R @ G).cpu().double().numpy()  # (B, 3, 3) pose of the unrotated source
-        t = pred.t.cpu().double().numpy() * MM_PER_M  # (B, 3) mm
+            fit = fitness(Xg, Y.repeat_interleave(H, dim=0), pred.R, pred.t, tau).cpu().numpy()  # (P·H,)
+        R = (pred.R @ G).cpu().double().numpy()  # (P·H, 3, 3) pose of the unrotated source
+        t = pred.t.cpu().double().numpy() * MM_PER_M  # (P·H, 3) mm
         conf = pred.confidence.cpu().numpy()
-        residual = pred.R.cpu().double().numpy()  # (B, 3, 3) the network's turn of each hypothesis
-        cos = (np.trace(residual, axis1=1, axis2=2) - 1) / 2  # (B,)
-        turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))  # (B,) degrees
+        residual = pred.R.cpu().double().numpy()  # (P·H, 3, 3) the network's turn of each hypothesis
+        cos = (np.trace(residual, axis1=1, axis2=2) - 1) / 2  # (P·H,)
+        turn = np.degrees(np.arccos(np.clip(cos, -1, 1)))  # (P·H,) degrees
         hypotheses = [
             Hypothesis(float(fit[b]), float(conf[b]), R[b], t[b], pred.matches[b], float(turn[b]))
-            for b in range(len(chunk))
+            for b in range(P * H)
         ]
         return hypotheses, seconds
 

@@ -60,7 +60,9 @@ class DCPNet(nn.Module):
         self.transformer = Transformer(config)
 
     def scores(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """source (B, M, 3), target (B, N, 3) → S_ij = ⟨f_x^i, f_y^j⟩ / √d: (B, M, N)."""
+        """source (B, M, 3), target (B, N, 3) → S_ij = ⟨f_x^i, f_y^j⟩ / √d: (B, M, N).
+
+        At inference target may be (B/H, N, 3), shared by H consecutive sources (:class:`DGCNN`)."""
         fx, fy = self.extractor(source, target)  # (B, d, M), (B, d, N)
         dtype = self.transformer.final_norm.weight.dtype  # bfloat16 on capable CPUs: precision.py
         fx, fy = self.transformer(fx.to(dtype), fy.to(dtype))  # (B, d, M), (B, d, N)
@@ -77,8 +79,13 @@ class DCPNet(nn.Module):
 
     @torch.no_grad()
     def predict(self, source: torch.Tensor, target: torch.Tensor) -> Prediction:
-        """source (B, M, 3), target (B, N, 3) metres → pose of the source in the target frame (DESIGN §4)."""
+        """source (B, M, 3), target (B, N, 3) metres → pose of the source in the target frame (DESIGN §4).
+
+        target may be (B/H, N, 3), shared by H consecutive sources (a pair's rotation hypotheses): the parts
+        of the network that see the target alone then run once for all H."""
         log_p = self(source, target)  # (B, M+1, N+1)
+        if len(target) != len(source):
+            target = target.repeat_interleave(len(source) // len(target), dim=0)  # (B, N, 3)
         src_idx, prob, keep = matches_from_log_assignment(log_p, self.config.match_threshold)
         R, t = pose_from_matches(source, target, src_idx, keep)
         tgt_idx = torch.arange(target.shape[1], device=target.device)

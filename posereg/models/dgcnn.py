@@ -162,21 +162,20 @@ def fused_edge_layer(
     conv: EdgeConv,
     norm: SampleBatchNorm,
     x: torch.Tensor,
-    y: torch.Tensor,
+    y: torch.Tensor | None,
     idx_x: torch.Tensor,
-    idx_y: torch.Tensor,
+    idx_y: torch.Tensor | None,
     workspace: torch.Tensor | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
+) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Inference form of one DGCNN layer: EdgeConv → MN → per-sample BatchNorm → ReLU → max over k.
 
     x (B, C, M), y (B, C, N), idx (B, ·, k) → (B, w, M), (B, w, N). MN and the test-time BatchNorm are one
     per-(sample, channel) affine map of the centred edge features, so ReLU of it is monotone and its max over
     the k edges is taken at the edges' max (positive slope) or min (negative slope): the (B, w, N, k) tensors
     (≈ 20 MB per cloud at paper size, ~10 passes over them) are never built. Equal to the training form
-    within float tolerance (tested).
+    within float tolerance (tested). ``y`` None: the source alone (its features never depend on the target).
     """
     var_x, hi_x, lo_x = centred_edge_extremes(conv, x, idx_x, workspace)
-    var_y, hi_y, lo_y = centred_edge_extremes(conv, y, idx_y, workspace)
     spread = torch.maximum(hi_x.amax(1), -lo_x.amin(1))  # (B, w) max |e − μ| of the source
     inv = 1.0 / spread.amax(dim=1, keepdim=True).clamp_min(EPS)  # (B, 1) = 1/β, shared by the target
 
@@ -185,6 +184,9 @@ def fused_edge_layer(
         e = torch.where(slope[:, None, :] >= 0, hi, lo)  # (B, L, w) the edge with the largest activation
         return F.relu(e * slope[:, None, :] + norm.bias).transpose(1, 2)
 
+    if y is None:
+        return act_max(var_x, hi_x, lo_x), None
+    var_y, hi_y, lo_y = centred_edge_extremes(conv, y, idx_y, workspace)
     return act_max(var_x, hi_x, lo_x), act_max(var_y, hi_y, lo_y)
 
 
@@ -218,43 +220,77 @@ class DGCNN(nn.Module):
         return F.relu(norm(fx)), F.relu(norm(fy))
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        if self.use_mn and not self.training and not torch.is_grad_enabled():
-            # inference in chunks of about CHUNK_ELEMS gathered edge terms: one pair at a time at paper size
-            # (its gathered terms stay in cache), 24 hypotheses together at the `cpu` size (there dispatch
-            # costs more than arithmetic); one gather buffer serves every layer, cloud and chunk
-            per_pair = (
-                self.k * max(source.shape[1], target.shape[1]) * max(c.nbr.out_channels for c in self.convs)
-            )
-            n = max(1, CHUNK_ELEMS // per_pair)
-            workspace = source.new_empty(min(n, len(source)) * per_pair)
-            chunks = [
-                self._layers(source[b : b + n], target[b : b + n], workspace)
-                for b in range(0, len(source), n)
-            ]
-            return torch.cat([p[0] for p in chunks]), torch.cat([p[1] for p in chunks])
-        return self._layers(source, target)
+        """source (B, M, 3), target (B, N, 3) → (B, d, M), (B, d, N).
+
+        At inference a target may be shared by H consecutive sources (a pair's rotation hypotheses): target
+        (B/H, N, 3) → fy (B/H, d, N). Under MN with per-sample BatchNorm the source's scale β cancels in the
+        target's features up to BatchNorm's ε (relative ~1e-4), so the target is run once, beside the first
+        of its H sources, and the other sources alone.
+        """
+        H = len(source) // len(target)
+        if H * len(target) != len(source):
+            raise ValueError(f"{len(target)} targets cannot be shared by {len(source)} sources")
+        if self.training or torch.is_grad_enabled():
+            if H != 1:
+                raise ValueError("a target shared by several sources is for inference only")
+            return self._layers(source, target)
+        first = source[::H]  # (B/H, M, 3) each target's first source
+        fx0, fy = self._chunked(first, target)
+        if H == 1:
+            return fx0, fy
+        rest = source.view(len(target), H, *source.shape[1:])[:, 1:].reshape(-1, *source.shape[1:])
+        fx_rest, _ = self._chunked(rest, None)  # ((H−1)·B/H, d, M)
+        fx = torch.cat([fx0[:, None], fx_rest.view(len(target), H - 1, *fx0.shape[1:])], dim=1)
+        return fx.view(len(source), *fx0.shape[1:]), fy
+
+    def _chunked(
+        self, source: torch.Tensor, target: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Inference over (B, M, 3) sources and their (B, N, 3) targets (None: sources alone)."""
+        if not self.use_mn:
+            return self._layers(source, target)
+        # in chunks of about CHUNK_ELEMS gathered edge terms: one pair at a time at paper size (its gathered
+        # terms stay in cache), 24 hypotheses together at the `cpu` size (there dispatch costs more than
+        # arithmetic); one gather buffer serves every layer, cloud and chunk
+        n_max = source.shape[1] if target is None else max(source.shape[1], target.shape[1])
+        per_pair = self.k * n_max * max(c.nbr.out_channels for c in self.convs)
+        n = max(1, CHUNK_ELEMS // per_pair)
+        workspace = source.new_empty(min(n, len(source)) * per_pair)
+        chunks = [
+            self._layers(source[b : b + n], None if target is None else target[b : b + n], workspace)
+            for b in range(0, len(source), n)
+        ]
+        fx = torch.cat([c[0] for c in chunks])
+        return fx, None if target is None else torch.cat([c[1] for c in chunks])
 
     def _layers(
-        self, source: torch.Tensor, target: torch.Tensor, workspace: torch.Tensor | None = None
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, M, 3), (B, N, 3) → (B, d, M), (B, d, N); with a ``workspace``, the fused inference layers."""
+        self, source: torch.Tensor, target: torch.Tensor | None, workspace: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(B, M, 3), (B, N, 3) → (B, d, M), (B, d, N); with a ``workspace``, the fused inference layers.
+
+        ``target`` None (inference only): the source's features alone.
+        """
         x = source.transpose(1, 2)  # (B, 3, M)
-        y = target.transpose(1, 2)  # (B, 3, N)
-        idx_x, idx_y = knn(x, self.k), knn(y, self.k)  # (B, M, k), (B, N, k): neighbourhoods of the input
+        y = None if target is None else target.transpose(1, 2)  # (B, 3, N)
+        idx_x = knn(x, self.k)  # (B, M, k): neighbourhoods of the input
+        idx_y = None if y is None else knn(y, self.k)  # (B, N, k)
         if self.use_mn:
-            x, y = match_norm(x, y)
+            x, y = match_norm(x, y) if y is not None else (match_norm(x, x)[0], None)
         outs_x, outs_y = [], []
         for conv, norm in zip(self.convs, self.norms, strict=True):
             if workspace is not None:
                 x, y = fused_edge_layer(conv, norm, x, y, idx_x, idx_y, workspace)  # (B, w, M), (B, w, N)
             else:
                 ex = conv(x, idx_x)  # (B, w, M, k)
-                ey = conv(y, idx_y)  # (B, w, N, k)
+                ey = conv(y, idx_y) if y is not None else ex  # (B, w, N, k)
                 ex, ey = self._norm_act(norm, ex, ey)
-                x, y = ex.amax(dim=-1), ey.amax(dim=-1)  # (B, w, M), (B, w, N)
+                x = ex.amax(dim=-1)  # (B, w, M)
+                y = ey.amax(dim=-1) if y is not None else None  # (B, w, N)
             outs_x.append(x)
             outs_y.append(y)
         dtype = self.proj.weight.dtype  # bfloat16 at inference on capable CPUs (posereg.models.precision)
         fx = self.proj(torch.cat(outs_x, dim=1).to(dtype)).to(source.dtype)  # (B, d, M)
+        if y is None:
+            return self._norm_act(self.proj_norm, fx, fx)[0], None
         fy = self.proj(torch.cat(outs_y, dim=1).to(dtype)).to(source.dtype)  # (B, d, N)
         return self._norm_act(self.proj_norm, fx, fy)

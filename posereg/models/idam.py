@@ -197,7 +197,10 @@ class IDAMNet(nn.Module):
     @torch.no_grad()
     def predict(self, source: torch.Tensor, target: torch.Tensor) -> Prediction:
         """source (B, M, 3), target (B, N, 3) metres → pose, kept matches (weight > 0) and a confidence:
-        the mean over source keypoints of σ(w_i) × max_j softmax(S_i)_j (valid and unambiguous)."""
+        the mean over source keypoints of σ(w_i) × max_j softmax(S_i)_j (valid and unambiguous). A target
+        shared by H consecutive sources (B/H, N, 3) is repeated: IDAM's features see both clouds."""
+        if len(target) != len(source):
+            target = target.repeat_interleave(len(source) // len(target), dim=0)  # (B, N, 3)
         out = self(source, target)
         keep = out.weights > 0  # (B, K)
         tgt = torch.gather(out.tgt_idx, 1, out.corr)  # (B, K) target index of every source keypoint's match

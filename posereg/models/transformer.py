@@ -3,6 +3,10 @@ features see the other cloud, f_x = θ_x + φ(θ_x, θ_y), f_y = θ_y + φ(θ_y,
 
 φ(a, b): encode b (self-attention + feed-forward), then decode a against it (self-attention, cross-attention
 to the encoded b, feed-forward); pre-LayerNorm residual blocks, as DCP.
+
+At inference the target may be shared by H consecutive sources (fy (B/H, d, N), a pair's rotation
+hypotheses): what depends on the target alone (its encoding, its decoder's self-attention block, the keys
+and values of its encoding) runs once per target, and is repeated H times where it meets the sources.
 """
 
 from __future__ import annotations
@@ -31,13 +35,17 @@ class Attention(nn.Module):
         nn.init.zeros_(self.out_proj.bias)
 
     def forward(self, q: torch.Tensor, kv: torch.Tensor) -> torch.Tensor:
-        """q: (B, L, d) queries, kv: (B, S, d) keys and values → (B, L, d)."""
+        """q: (B, L, d) queries, kv: (B, S, d) keys and values, or (B/H, S, d) shared by H consecutive
+        queries → (B, L, d)."""
         B, L, d = q.shape
         S, h = kv.shape[1], self.heads
         w_q, w_kv = self.in_proj_weight.split([d, 2 * d])
         b_q, b_kv = self.in_proj_bias.split([d, 2 * d])
         Q = F.linear(q, w_q, b_q).view(B, L, h, d // h).transpose(1, 2)  # (B, h, L, d/h)
-        K, V = F.linear(kv, w_kv, b_kv).view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 × (B, h, S, d/h)
+        KV = F.linear(kv, w_kv, b_kv)  # (B/H, S, 2d)
+        if len(kv) != B:
+            KV = KV.repeat_interleave(B // len(kv), dim=0)  # (B, S, 2d)
+        K, V = KV.view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 × (B, h, S, d/h)
         out = F.scaled_dot_product_attention(Q, K, V)  # (B, h, L, d/h)
         return self.out_proj(out.transpose(1, 2).reshape(B, L, d))
 
@@ -74,16 +82,19 @@ class DecoderLayer(nn.Module):
         self.ff = _FeedForward(d, ff)
 
     def forward(self, q: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
-        """q: (B, L, d) queries, memory: (B, L', d) encoded other cloud → (B, L, d)."""
+        """q: (B, L, d) queries, memory: (B, L', d) encoded other cloud → (B, L, d). Either may be shared by
+        H consecutive rows of the other (batch B/H); the output has the larger batch."""
         h = self.norm1(q)
         q = self.self_attn(h, h).add_(q)
+        if len(q) < len(memory):
+            q = q.repeat_interleave(len(memory) // len(q), dim=0)  # (B, L, d)
         h = self.norm2(q)
         q = self.cross_attn(h, memory).add_(q)
         return self.ff(self.norm3(q)).add_(q)
 
 
 class Transformer(nn.Module):
-    """(B, d, M), (B, d, N) → conditioned features (B, d, M), (B, d, N)."""
+    """(B, d, M), (B, d, N) or (B/H, d, N) shared → conditioned features (B, d, M), (B, d, N)."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
@@ -97,7 +108,8 @@ class Transformer(nn.Module):
         return self.final_norm(self.decoder(a, self.encoder(b)))
 
     def forward(self, fx: torch.Tensor, fy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        x, y = fx.transpose(1, 2), fy.transpose(1, 2)  # (B, M, d), (B, N, d)
+        x, y = fx.transpose(1, 2), fy.transpose(1, 2)  # (B, M, d), (B/H, N, d)
         x_out = self.phi(x, y).add_(x)  # (B, M, d)
-        y_out = self.phi(y, x).add_(y)  # (B, N, d)
+        H = len(x) // len(y)
+        y_out = self.phi(y, x).add_(y.repeat_interleave(H, dim=0) if H > 1 else y)  # (B, N, d)
         return x_out.transpose(1, 2), y_out.transpose(1, 2)

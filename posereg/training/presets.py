@@ -163,8 +163,12 @@ def make_config(
     fpfh_radii: tuple[float, float] | None = None,
     nll_balance: float | None = None,
     lr_schedule: str | None = None,
+    rotation_start: float | None = None,
 ) -> TrainConfig:
     """A preset with the command-line overrides applied (None keeps the preset's value).
+
+    rotation_start: the curriculum's first angle (degrees); at or above the preset's end the range is the
+    end from step 0 (no ramp), which is what a fine-tune of a run that reached the end wants.
 
     IDAM models ('idam-mn', 'idam-fpfh') default to ``IDAM_LRS[preset]`` (else the preset's rate) and train
     with IDAM's own loss (``loss`` 'nll'; 'svd' is refused). fpfh_radii: (normal, feature) radii in metres.
@@ -189,6 +193,14 @@ def make_config(
         matcher=matcher if matcher is not None else base.model.matcher,
         **radii,
     )
+    rotation = base.rotation
+    if rotation_start is not None:
+        if not 0.0 < rotation_start <= 180.0:
+            raise PoseregError(f"rotation start must be in (0, 180] degrees, got {rotation_start}")
+        if rotation_start >= rotation.end:
+            rotation = RotationSchedule(float(rotation_start), float(rotation_start), 0)
+        else:
+            rotation = replace(rotation, start=float(rotation_start))
     over = {
         "iterations": iterations,
         "batch_size": batch_size,
@@ -198,4 +210,4 @@ def make_config(
         "nll_balance": nll_balance,
         "lr_schedule": lr_schedule,
     }
-    return replace(base, model=m, **{k: v for k, v in over.items() if v is not None})
+    return replace(base, model=m, rotation=rotation, **{k: v for k, v in over.items() if v is not None})
