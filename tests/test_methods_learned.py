@@ -106,7 +106,7 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
             assert r.fitness == 1.0 and np.linalg.norm(r.t - t_gt) < 0.05 * obj.diameter
             # the kept pose first; the network turned no other hypothesis, so its other poses are left to
             # the 24 hypotheses themselves, which follow
-            assert r.candidates.shape == (25, 4, 4) and lm.default_candidates == 48
+            assert r.candidates.shape == (25, 4, 4) and lm.default_candidates == 49
             np.testing.assert_allclose(r.candidates[0], r.transformation)
             np.testing.assert_allclose(r.candidates[1:, :3, :3], cube_group(), atol=1e-12)
             centre = x.mean(0)
@@ -117,7 +117,7 @@ def test_hypotheses_cover_so3_and_selection_uses_fitness(ckpt, obj, monkeypatch)
 
 
 def test_turned_network_poses_are_verified_unturned_ones_left_to_their_hypotheses(ckpt, obj, monkeypatch):
-    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24)
+    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24, refine_passes=0)
     turn = torch.tensor(axis_angle([0.0, 0.0, 1.0], np.radians(30.0)), dtype=torch.float32)
     turned = []
 
@@ -141,7 +141,7 @@ def test_turned_network_poses_are_verified_unturned_ones_left_to_their_hypothese
 
 
 def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):
-    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24)
+    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24, refine_passes=0)
     seen = []
     real = lm.model.predict
     monkeypatch.setattr(lm.model, "predict", lambda s, t: seen.append(len(s)) or real(s, t))
@@ -153,6 +153,48 @@ def test_init_replaces_hypotheses(ckpt, obj, monkeypatch):
     assert r.candidates.shape == (2, 4, 4)
     np.testing.assert_allclose(r.candidates[0], r.transformation)
     np.testing.assert_allclose(r.candidates[1], init)
+
+
+def _half_way(x_m: np.ndarray, R_gt: np.ndarray, seen: list):
+    """A fake ``predict`` that turns every source (x_m turned by some G) half-way to R_gt."""
+    from posereg.geometry.transforms import kabsch
+
+    def predict(source, target):
+        seen.append(len(source))
+        R = []
+        for s in source.double().numpy():
+            G, _ = kabsch(x_m, s)  # the rotation the source was turned by
+            res = R_gt @ G.T  # what is left to turn
+            angle = np.arccos(np.clip((np.trace(res) - 1) / 2, -1, 1))
+            axis = np.array([res[2, 1] - res[1, 2], res[0, 2] - res[2, 0], res[1, 0] - res[0, 1]])
+            R.append(axis_angle(axis / max(np.linalg.norm(axis), 1e-12), angle / 2))
+        R = torch.tensor(np.stack(R), dtype=torch.float32)  # (B, 3, 3)
+        t = target.mean(1) - (source @ R.transpose(1, 2)).mean(1)  # (B, 3)
+        B = len(source)
+        return Prediction(R, t, [torch.zeros(0, 2, dtype=torch.long)] * B, torch.zeros(B))
+
+    return predict
+
+
+def test_refinement_passes_start_from_the_last_pose_and_keep_the_fittest(ckpt, obj, monkeypatch):
+    """A network that turns every source half-way to the truth: each refinement pass halves the error."""
+    from posereg.units import M_PER_MM
+
+    R_gt = axis_angle([1.0, 2.0, 0.5], np.radians(35.0))
+    t_gt = np.array([10.0, -20.0, 800.0])
+    errors, batches = {}, {}
+    for passes in (0, 3):
+        lm = LearnedMethod(ckpt, device="cpu", hypotheses=24, refine_passes=passes)
+        x = lm.source_for(obj)
+        seen = batches.setdefault(passes, [])
+        monkeypatch.setattr(lm.model, "predict", _half_way(x * M_PER_MM, R_gt, seen))
+        r = lm.register(obj, x @ R_gt.T + t_gt)
+        errors[passes] = rotation_error_deg(r.R, R_gt)
+        if passes:
+            np.testing.assert_allclose(r.candidates[0], r.transformation)  # the refined pose first,
+            assert rotation_error_deg(r.candidates[1, :3, :3], R_gt) > 2 * errors[passes]  # then the first's
+    assert batches == {0: [24], 3: [24, 1, 1, 1]}
+    assert errors[0] > 0.1 and errors[3] < errors[0] / 6  # halved three times: an eighth
 
 
 def test_bad_checkpoints_and_values(ckpt, tmp_path):

@@ -31,6 +31,10 @@ def test_the_learned_method_defaults_to_the_shipped_weights_and_24_hypotheses():
 
     m = make_method("dcp-mn", device="cpu")
     assert m.name == "dcp-mn" and len(m.rotations) == 24 and m.checkpoint == SHIPPED
+    # alone it refines its own pose; under ICP the verification does, unless asked
+    assert m.refine_passes == 3 and m.default_candidates == 49
+    assert make_method("dcp-mn+icp", device="cpu").method.refine_passes == 0
+    assert make_method("dcp-mn+icp", device="cpu", refine_passes=2).method.refine_passes == 2
 
 
 @needs_weights

@@ -6,8 +6,10 @@ covers SO(3)), all (pair, hypothesis) in one batch; the residual (R_h, t_h) give
 ``candidates``: the poses by fitness (the fraction of target points within ``assign_ratio × diameter`` of the
 moved source; ties: the network's confidence), then the hypotheses themselves placed behind the target
 centroid (:func:`~posereg.methods.base.centre_behind`), so refinement still verifies a start the network moved
-away. ``init`` replaces the hypotheses by its rotation. CPU passes use ``threads`` (1 on busy cores: each
-OpenMP barrier waits for a descheduled thread); ``precision`` 'auto': bfloat16 where the CPU has native units.
+away. ``refine_passes``: the best pose goes through the network again, each pass from the last one's pose;
+the pose of highest fitness (on a tie the later one) is kept. ``init`` replaces the hypotheses by its
+rotation. CPU passes use ``threads`` (1 on busy cores: each OpenMP barrier waits for a descheduled thread);
+``precision`` 'auto': bfloat16 where the CPU has native units.
 """
 
 from __future__ import annotations
@@ -39,6 +41,8 @@ from posereg.models.checkpoint import ASSIGN_RATIO, load_checkpoint
 from posereg.models.device import resolve_device
 from posereg.models.precision import resolve_precision, set_inference_precision
 from posereg.units import M_PER_MM, MM_PER_M
+
+REFINE_PASSES = 3  # network passes from its own best pose (docs/EXPERIMENTS.md, session 14)
 
 
 def fitness(source: torch.Tensor, target: torch.Tensor, R: torch.Tensor, t: torch.Tensor, tau: torch.Tensor):
@@ -113,6 +117,7 @@ class LearnedMethod(RegistrationMethod):
         threads: int | None = None,
         precision: str = "auto",
         verify: VerifyConfig = VerifyConfig(),
+        refine_passes: int = REFINE_PASSES,
     ):
         self.device = resolve_device(device)
         self.checkpoint = Path(checkpoint)
@@ -126,7 +131,11 @@ class LearnedMethod(RegistrationMethod):
             trained = info.get("train_config", {}).get("rotation", {}).get("end", 180.0)
             hypotheses = 24 if float(trained) < 180.0 else 1
         self.rotations = hypothesis_rotations(hypotheses)  # (H, 3, 3)
-        self.default_candidates = 2 * len(self.rotations)  # the network's poses, then the hypotheses
+        if refine_passes < 0:
+            raise PoseregError(f"refine passes must be ≥ 0, got {refine_passes}")
+        self.refine_passes = int(refine_passes)
+        # the refined pose, the network's poses, then the hypotheses
+        self.default_candidates = 2 * len(self.rotations) + (self.refine_passes > 0)
         self.batch_size = max(1, int(batch_size))
         self.seed = int(seed)
         if threads is not None and threads < 1:
@@ -194,11 +203,26 @@ class LearnedMethod(RegistrationMethod):
         inits = list(inits) if inits is not None else [None] * len(models)
         pairs = [self._pair(m, y, init) for m, y, init in zip(models, targets, inits, strict=True)]
         hypotheses, net_time = self._run_network(pairs)
-        per_pair = net_time / max(len(models), 1)
+        ranked = [sorted(h, key=lambda h: (h.fitness, h.confidence), reverse=True) for h in hypotheses]
+        best, refine_time = self._refine(pairs, [r[0] for r in ranked])
+        per_pair = (net_time + refine_time) / max(len(models), 1)
         return [
-            self._result(pair, ranked, m, y, init, per_pair)
-            for pair, ranked, m, y, init in zip(pairs, hypotheses, models, targets, inits, strict=True)
+            self._result(pair, [b] + r if b is not r[0] else r, m, y, init, per_pair)
+            for pair, b, r, m, y, init in zip(pairs, best, ranked, models, targets, inits, strict=True)
         ]
+
+    def _refine(self, pairs: Sequence[_Pair], best: list[Hypothesis]) -> tuple[list[Hypothesis], float]:
+        """``refine_passes`` more passes of the network, each from the previous pass's pose (the residual is
+        small, where the network is most precise) → per pair the pose of highest fitness (on a tie the later
+        pass's), and the seconds."""
+        seconds, current = 0.0, list(best)
+        for _ in range(self.refine_passes):
+            starts = [p._replace(rotations=h.R[None]) for p, h in zip(pairs, current, strict=True)]
+            again, s = self._run_network(starts)
+            seconds += s
+            current = [a[0] for a in again]
+            best = [c if c.fitness >= b.fitness else b for c, b in zip(current, best, strict=True)]
+        return best, seconds
 
     def _pair(self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None) -> _Pair:
         """What the network sees of one (model, target) pair, and the rotations it starts from."""
@@ -267,12 +291,13 @@ class LearnedMethod(RegistrationMethod):
     def _candidates(
         self, ranked: Sequence[Hypothesis], model: ObjectModel, target: np.ndarray, init: np.ndarray | None
     ) -> np.ndarray:
-        """(≤ 2H, 4, 4): the pose, then the network's other poses that turned their hypothesis (one it left
-        as it was adds only a translation to the hypothesis, verified below), then the hypotheses themselves
-        (placed like icp's starts), or the init."""
+        """(≤ 2H + 1, 4, 4): the pose, then the network's other poses that turned their hypothesis (one it
+        left as it was adds only a translation to the hypothesis, verified below), then the hypotheses
+        themselves (placed like icp's starts), or the init."""
         turned = [ranked[0]] + [h for h in ranked[1:] if h.turn_deg >= self.unturned_deg]
         n = len(turned)
-        candidates = np.tile(np.eye(4), (n + len(ranked), 1, 1))  # (≤ 2H, 4, 4)
+        starts = len(self.rotations) if init is None else 1
+        candidates = np.tile(np.eye(4), (n + starts, 1, 1))  # (≤ 2H + 1, 4, 4)
         candidates[:n, :3, :3] = [h.R for h in turned]
         candidates[:n, :3, 3] = [h.t for h in turned]
         if init is None:
@@ -285,15 +310,13 @@ class LearnedMethod(RegistrationMethod):
     def _result(
         self,
         pair: _Pair,
-        hypotheses: list[Hypothesis],
+        ranked: list[Hypothesis],
         model: ObjectModel,
         target: np.ndarray,
         init: np.ndarray | None,
         network_s: float,
     ) -> RegistrationResult:
-        """The best hypothesis by (fitness, confidence) as the pose, its matches in the caller's indices, the
-        others as candidates."""
-        ranked = sorted(hypotheses, key=lambda h: (h.fitness, h.confidence), reverse=True)  # stable on ties
+        """``ranked[0]`` as the pose, its matches in the caller's indices, all of them as candidates."""
         best = ranked[0]
         matches = best.matches.cpu().numpy()
         matches = (

@@ -100,7 +100,9 @@ def make_method(
     network poses and its 24 hypotheses); icp_keep: how many of them, best-ranked after the coarse
     alignment, are refined on every scene point (default: :class:`~posereg.methods.config.VerifyConfig`'s
     ``keep``; more buys accuracy for time, docs/EXPERIMENTS.md). opts: learned-method options (hypotheses,
-    batch_size, threads, precision); ``icp`` takes ``hypotheses`` too (ICP from every rotation hypothesis).
+    batch_size, threads, precision, refine_passes); ``icp`` takes ``hypotheses`` too (ICP from every rotation
+    hypothesis). A learned method under ICP makes no refinement passes unless asked: the verification's
+    alignment refines its pose (the passes changed no AR there, docs/EXPERIMENTS.md session 14).
     """
     from posereg.methods.refine import ICP_MODES, Refined  # Open3D: only once a method is made
 
@@ -115,6 +117,8 @@ def make_method(
         if value is not None and icp is None:
             raise PoseregError(f"{flag} applies to ICP refinement: add --icp (or name the method {name}+icp)")
     opts = {k: v for k, v in opts.items() if v is not None}
+    if icp is not None and (base in LEARNED or base not in CLASSICAL):
+        opts.setdefault("refine_passes", 0)
     if base in LEARNED:
         method = _learned(base, checkpoint, device, seed, opts)
     elif base in CLASSICAL:
