@@ -1,6 +1,7 @@
 """Put a run's best weights into the package: ``posereg/weights/dcp-mn.pt`` and the record beside it.
 
     python -m bench.ship_weights RUN_DIR [--bench FIGURES.json] [--note TEXT]
+    python -m bench.ship_weights --bench FIGURES.json      # the record's bench figures only (new code)
 
 The checkpoint keeps what inference and ``train --init`` need (weights, model and training configs, step,
 best validation metrics), not the optimizer or RNG states, so it is about a third of ``best.pt``.
@@ -80,13 +81,30 @@ def ship(run: Path, bench: dict | None, note: str, name: str = "dcp-mn") -> Path
     return dst
 
 
+def refresh_bench(bench: dict, name: str = "dcp-mn") -> Path:
+    """Replace the shipped record's bench figures by a newer run's (the code changed, the weights did not)."""
+    path = WEIGHTS / f"{name}.json"
+    record = json.loads(path.read_text())
+    weights = WEIGHTS / record["file"]
+    if hashlib.sha256(weights.read_bytes()).hexdigest() != record["sha256"]:
+        raise SystemExit(f"{weights}: not the file {path.name} describes")
+    record["bench"] = bench
+    write_json(path, record)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("run", type=Path, help="run folder with best.pt, config.json, metrics.jsonl")
+    ap.add_argument("run", type=Path, nargs="?", help="run folder with best.pt, config.json, metrics.jsonl")
     ap.add_argument("--bench", type=Path, default=None, help="JSON of the bench figures it reached")
     ap.add_argument("--note", default="", help="one line on how it was trained")
     args = ap.parse_args(argv)
     bench = _bench_rows(json.loads(args.bench.read_text())) if args.bench else None
+    if args.run is None:
+        if bench is None:
+            ap.error("give a run folder, or --bench alone to refresh the shipped record's figures")
+        print(f"wrote the bench figures of {args.bench} into {refresh_bench(bench)}")
+        return 0
     dst = ship(args.run, bench, args.note)
     print(f"wrote {dst} ({dst.stat().st_size / 1e6:.2f} MB) and {dst.with_suffix('.json').name}")
     return 0

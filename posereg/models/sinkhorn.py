@@ -73,7 +73,7 @@ def _potentials_no_grad(
     mu, nu = log_mu.exp(), log_nu.exp()  # (B, M+1), (B, N+1)
     lo, hi = math.exp(-SCALING_BOUND), math.exp(SCALING_BOUND)
     u = log_mu - _lse(Z + v[:, None, :], dim=2)  # (B, M+1) first row update, exact
-    K = _kernel(Z, u, v)  # (B, M+1, N+1) kernel with the absorbed potentials
+    K, Kt = _kernels(Z, u, v)  # (B, M+1, N+1) kernel with the absorbed potentials, and its transpose
     a, b = torch.ones_like(u), torch.ones_like(v)  # scaling vectors: potentials are u + log a, v + log b
 
     def fine(x: torch.Tensor) -> bool:
@@ -84,19 +84,26 @@ def _potentials_no_grad(
         if absorbed > MAX_ABSORPTIONS:
             return _log_iterations(Z, log_mu, log_nu, v + b.log(), iters - it)
         if it:  # the first row update is done above
-            a = mu / (K @ b[..., None])[..., 0]
+            a = mu / (b[:, None, :] @ Kt)[:, 0]  # μ / K b, as a row vector: (B, 1, N+1) @ (B, N+1, M+1)
             if not fine(a):  # redo exactly in the log domain, absorb
                 v, b = v + b.log(), torch.ones_like(b)
                 u, a = log_mu - _lse(Z + v[:, None, :], dim=2), torch.ones_like(a)
-                K = _kernel(Z, u, v)
+                K, Kt = _kernels(Z, u, v)
                 absorbed += 1
-        b = nu / (K.transpose(1, 2) @ a[..., None])[..., 0]
+        b = nu / (a[:, None, :] @ K)[:, 0]  # ν / Kᵀ a: (B, 1, M+1) @ (B, M+1, N+1)
         if not fine(b):
             u, a = u + a.log(), torch.ones_like(a)
             v, b = log_nu - _lse(Z + u[:, :, None], dim=1), torch.ones_like(b)
-            K = _kernel(Z, u, v)
+            K, Kt = _kernels(Z, u, v)
             absorbed += 1
     return u + a.log(), v + b.log()
+
+
+def _kernels(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_kernel` and its transpose, contiguous: the matrix-vector products are taken with the vector
+    as a row, (1, n) @ (n, m), which runs several times faster than (m, n) @ (n, 1) here."""
+    K = _kernel(Z, u, v)
+    return K, K.transpose(1, 2).contiguous()
 
 
 def _kernel(Z: torch.Tensor, u: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
