@@ -1,16 +1,13 @@
 """Registration with a trained network checkpoint (DCP-MN; any model with the uniform ``predict`` API).
 
-Callers pass mm, the network sees metres (converted here, at the edge). ``hypotheses=24`` turns the source by
-each cube-group rotation G_h (every rotation lies within 62.8° of one, so a network trained on a limited range
-covers SO(3)), all (pair, hypothesis) in one batch; the residual (R_h, t_h) gives the pose (R_h G_h, t_h).
-``candidates``: the poses by fitness (the fraction of target points within ``assign_ratio × diameter`` of the
-moved source; ties: the network's confidence), then the hypotheses themselves placed behind the target
-centroid (:func:`~posereg.methods.base.centre_behind`), so refinement still verifies a start the network moved
-away. ``refine_passes``: the best pose goes through the network again, each pass from the last one's pose;
-the pose of highest fitness (on a tie the later one) is kept. ``init`` replaces the hypotheses by its
-rotation. CPU passes use ``threads`` (1 on busy cores: each OpenMP barrier waits for a descheduled thread);
-``precision`` 'auto': bfloat16 where the CPU has native units.
-"""
+Callers pass mm, the network sees metres. ``hypotheses=24`` turns the source by each cube-group rotation G_h
+(every rotation lies within 62.8° of one: a network trained on a limited range covers SO(3)), all in one
+batch; the residual (R_h, t_h) gives the pose (R_h G_h, t_h). ``candidates``: the poses by fitness (share of
+target points within ``assign_ratio × diameter`` of the moved source; ties: confidence), then the hypotheses
+placed behind the target centroid, so refinement still verifies a start the network moved away.
+``refine_passes``: the best pose goes through the network again from its own pose; the fittest is kept.
+``init`` replaces the hypotheses by its rotation. ``threads``: 1 on busy cores; ``precision`` 'auto': bf16
+where the CPU has native units."""
 
 from __future__ import annotations
 

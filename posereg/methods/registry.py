@@ -91,18 +91,13 @@ def make_method(
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally verified and refined by ICP.
 
-    name: a method name, optionally ending in '+icp' (refinement, as ``icp='point'``), or the path of a
-    checkpoint file (a learned method). icp: None (the method's own pose) or refinement
-    (:class:`~posereg.methods.refine.Refined`), naming the Open3D ICP that ends it when no view is given:
-    'point'(-to-point) or (point-to-)'plane'; with a view (every image the pipeline registers) the mask-aware
-    alignment is the last stage and both refine alike. icp_candidates: how many of the method's ranked
-    poses refinement verifies (default: the method's ``default_candidates``, e.g. a learned method's 24
-    network poses and its 24 hypotheses); icp_keep: how many of them, best-ranked after the coarse
-    alignment, are refined on every scene point (default: :class:`~posereg.methods.config.VerifyConfig`'s
-    ``keep``; more buys accuracy for time, docs/EXPERIMENTS.md). opts: learned-method options (hypotheses,
-    batch_size, threads, precision, refine_passes); ``icp`` takes ``hypotheses`` too (ICP from every rotation
-    hypothesis). A learned method under ICP makes no refinement passes unless asked: the verification's
-    alignment refines its pose (the passes changed no AR there, docs/EXPERIMENTS.md session 14).
+    name: a method name, optionally ending in '+icp', or a checkpoint file (a learned method). icp: None (the
+    method's own pose) or :class:`~posereg.methods.refine.Refined`, naming the Open3D ICP that ends it when no
+    view is given ('point' or 'plane'; with a view the mask-aware alignment is last and both refine alike).
+    icp_candidates: how many ranked poses are verified (default the method's ``default_candidates``);
+    icp_keep: how many coarse fits are refined on every scene point (default ``VerifyConfig.keep``). opts:
+    learned-method options (hypotheses, batch_size, threads, precision, refine_passes; ``icp`` takes
+    hypotheses too). Under ICP a learned method makes no refinement passes unless asked (they changed no AR).
     """
     from posereg.methods.refine import ICP_MODES, Refined  # Open3D: only once a method is made
 
