@@ -37,6 +37,7 @@ from posereg.methods.config import VerifyConfig
 from posereg.models.checkpoint import ASSIGN_RATIO, load_checkpoint
 from posereg.models.device import resolve_device
 from posereg.models.precision import resolve_precision, set_inference_precision
+from posereg.models.shared import repeat_shared
 from posereg.units import M_PER_MM, MM_PER_M
 
 REFINE_PASSES = 3  # network passes from its own best pose (docs/EXPERIMENTS.md, session 14)
@@ -272,7 +273,7 @@ class LearnedMethod(RegistrationMethod):
         with torch.inference_mode(), torch_threads(self.threads):
             pred = self.model.predict(Xg, Y)  # Y shared by each pair's H hypotheses
             seconds = time.perf_counter() - t0
-            fit = fitness(Xg, Y.repeat_interleave(H, dim=0), pred.R, pred.t, tau).cpu().numpy()  # (P·H,)
+            fit = fitness(Xg, repeat_shared(Y, P * H), pred.R, pred.t, tau).cpu().numpy()  # (P·H,)
         R = (pred.R @ G).cpu().double().numpy()  # (P·H, 3, 3) pose of the unrotated source
         t = pred.t.cpu().double().numpy() * MM_PER_M  # (P·H, 3) mm
         conf = pred.confidence.cpu().numpy()

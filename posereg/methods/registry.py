@@ -112,7 +112,7 @@ def make_method(
         if value is not None and icp is None:
             raise PoseregError(f"{flag} applies to ICP refinement: add --icp (or name the method {name}+icp)")
     opts = {k: v for k, v in opts.items() if v is not None}
-    if icp is not None and (base in LEARNED or base not in CLASSICAL):
+    if icp is not None and base not in CLASSICAL:  # a learned method, by name or checkpoint file
         opts.setdefault("refine_passes", 0)
     if base in LEARNED:
         method = _learned(base, checkpoint, device, seed, opts)

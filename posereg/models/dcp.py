@@ -15,6 +15,7 @@ from posereg.models.config import ModelConfig
 from posereg.models.dgcnn import DGCNN
 from posereg.models.kabsch import weighted_kabsch
 from posereg.models.prediction import Prediction
+from posereg.models.shared import repeat_shared
 from posereg.models.sinkhorn import log_sinkhorn, log_softmax_matcher
 from posereg.models.transformer import Transformer
 
@@ -84,8 +85,7 @@ class DCPNet(nn.Module):
         target may be (B/H, N, 3), shared by H consecutive sources (a pair's rotation hypotheses): the parts
         of the network that see the target alone then run once for all H."""
         log_p = self(source, target)  # (B, M+1, N+1)
-        if len(target) != len(source):
-            target = target.repeat_interleave(len(source) // len(target), dim=0)  # (B, N, 3)
+        target = repeat_shared(target, len(source))  # (B, N, 3)
         src_idx, prob, keep = matches_from_log_assignment(log_p, self.config.match_threshold)
         R, t = pose_from_matches(source, target, src_idx, keep)
         tgt_idx = torch.arange(target.shape[1], device=target.device)

@@ -212,12 +212,12 @@ class DGCNN(nn.Module):
         self.proj_norm = make_norm(config.norm, config.emb_dims, 1)
 
     def _norm_act(
-        self, norm: nn.Module, fx: torch.Tensor, fy: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        """MN (when enabled) on the pair, then BatchNorm + ReLU on each cloud separately."""
+        self, norm: nn.Module, fx: torch.Tensor, fy: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """MN (when enabled) on the pair, then BatchNorm + ReLU on each cloud separately (fy None: none)."""
         if self.use_mn:
             fx, fy = match_norm(fx, fy)
-        return F.relu(norm(fx)), F.relu(norm(fy))
+        return F.relu(norm(fx)), None if fy is None else F.relu(norm(fy))
 
     def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """source (B, M, 3), target (B, N, 3) → (B, d, M), (B, d, N).
@@ -275,22 +275,20 @@ class DGCNN(nn.Module):
         idx_x = knn(x, self.k)  # (B, M, k): neighbourhoods of the input
         idx_y = None if y is None else knn(y, self.k)  # (B, N, k)
         if self.use_mn:
-            x, y = match_norm(x, y) if y is not None else (match_norm(x, x)[0], None)
+            x, y = match_norm(x, y)
         outs_x, outs_y = [], []
         for conv, norm in zip(self.convs, self.norms, strict=True):
             if workspace is not None:
                 x, y = fused_edge_layer(conv, norm, x, y, idx_x, idx_y, workspace)  # (B, w, M), (B, w, N)
             else:
                 ex = conv(x, idx_x)  # (B, w, M, k)
-                ey = conv(y, idx_y) if y is not None else ex  # (B, w, N, k)
+                ey = None if y is None else conv(y, idx_y)  # (B, w, N, k)
                 ex, ey = self._norm_act(norm, ex, ey)
                 x = ex.amax(dim=-1)  # (B, w, M)
-                y = ey.amax(dim=-1) if y is not None else None  # (B, w, N)
+                y = None if ey is None else ey.amax(dim=-1)  # (B, w, N)
             outs_x.append(x)
             outs_y.append(y)
         dtype = self.proj.weight.dtype  # bfloat16 at inference on capable CPUs (posereg.models.precision)
         fx = self.proj(torch.cat(outs_x, dim=1).to(dtype)).to(source.dtype)  # (B, d, M)
-        if y is None:
-            return self._norm_act(self.proj_norm, fx, fx)[0], None
-        fy = self.proj(torch.cat(outs_y, dim=1).to(dtype)).to(source.dtype)  # (B, d, N)
+        fy = None if y is None else self.proj(torch.cat(outs_y, dim=1).to(dtype)).to(source.dtype)  # (B,d,N)
         return self._norm_act(self.proj_norm, fx, fy)

@@ -23,6 +23,7 @@ from posereg.models.dgcnn import DGCNN, make_norm
 from posereg.models.fpfh import FPFH_DIMS, fpfh_features
 from posereg.models.kabsch import weighted_kabsch
 from posereg.models.prediction import Prediction
+from posereg.models.shared import repeat_shared
 
 KEYPOINT_DIVISOR = 6  # hard elimination keeps M / 6 points (IDAM)
 SIM_WIDTH = 32  # similarity-CNN width (IDAM)
@@ -199,8 +200,7 @@ class IDAMNet(nn.Module):
         """source (B, M, 3), target (B, N, 3) metres → pose, kept matches (weight > 0) and a confidence:
         the mean over source keypoints of σ(w_i) × max_j softmax(S_i)_j (valid and unambiguous). A target
         shared by H consecutive sources (B/H, N, 3) is repeated: IDAM's features see both clouds."""
-        if len(target) != len(source):
-            target = target.repeat_interleave(len(source) // len(target), dim=0)  # (B, N, 3)
+        target = repeat_shared(target, len(source))  # (B, N, 3)
         out = self(source, target)
         keep = out.weights > 0  # (B, K)
         tgt = torch.gather(out.tgt_idx, 1, out.corr)  # (B, K) target index of every source keypoint's match

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from posereg.models.config import ModelConfig
+from posereg.models.shared import repeat_shared
 
 
 class Attention(nn.Module):
@@ -42,9 +43,7 @@ class Attention(nn.Module):
         w_q, w_kv = self.in_proj_weight.split([d, 2 * d])
         b_q, b_kv = self.in_proj_bias.split([d, 2 * d])
         Q = F.linear(q, w_q, b_q).view(B, L, h, d // h).transpose(1, 2)  # (B, h, L, d/h)
-        KV = F.linear(kv, w_kv, b_kv)  # (B/H, S, 2d)
-        if len(kv) != B:
-            KV = KV.repeat_interleave(B // len(kv), dim=0)  # (B, S, 2d)
+        KV = repeat_shared(F.linear(kv, w_kv, b_kv), B)  # (B, S, 2d) from (B/H, S, 2d)
         K, V = KV.view(B, S, 2, h, d // h).permute(2, 0, 3, 1, 4)  # 2 × (B, h, S, d/h)
         out = F.scaled_dot_product_attention(Q, K, V)  # (B, h, L, d/h)
         return self.out_proj(out.transpose(1, 2).reshape(B, L, d))
@@ -86,8 +85,7 @@ class DecoderLayer(nn.Module):
         H consecutive rows of the other (batch B/H); the output has the larger batch."""
         h = self.norm1(q)
         q = self.self_attn(h, h).add_(q)
-        if len(q) < len(memory):
-            q = q.repeat_interleave(len(memory) // len(q), dim=0)  # (B, L, d)
+        q = repeat_shared(q, max(len(q), len(memory)))  # (B, L, d)
         h = self.norm2(q)
         q = self.cross_attn(h, memory).add_(q)
         return self.ff(self.norm3(q)).add_(q)
@@ -110,6 +108,5 @@ class Transformer(nn.Module):
     def forward(self, fx: torch.Tensor, fy: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x, y = fx.transpose(1, 2), fy.transpose(1, 2)  # (B, M, d), (B/H, N, d)
         x_out = self.phi(x, y).add_(x)  # (B, M, d)
-        H = len(x) // len(y)
-        y_out = self.phi(y, x).add_(y.repeat_interleave(H, dim=0) if H > 1 else y)  # (B, N, d)
+        y_out = self.phi(y, x).add_(repeat_shared(y, len(x)))  # (B, N, d)
         return x_out.transpose(1, 2), y_out.transpose(1, 2)
