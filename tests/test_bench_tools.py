@@ -61,3 +61,24 @@ def test_house_counts_docstrings_long_files_and_import_cycles(tmp_path):
     out = tmp_path / "house.json"
     assert house.main(["--root", str(tmp_path), "--json", str(out)]) == 0
     assert json.loads(out.read_text())["import_cycles"] == fig["import_cycles"]
+
+
+def test_ar_curve_takes_a_runs_snapshots_in_step_order_then_best(tmp_path):
+    """Snapshots sort by the step they hold, not by name (an older copy named step-99.pt holds step 10)."""
+    import dataclasses
+
+    import torch
+    from helpers_pairs import make_cache
+
+    from bench.ar_curve import checkpoints
+    from posereg.training import make_config, read_checkpoint, train
+
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(make_config("tiny"), iterations=30, ckpt_every=10, val_every=10, log_every=5)
+    run = train(
+        make_cache(n_samples=8, n_target=96), cfg, tmp_path / "run", device="cpu", snapshot_every=10
+    ).run_dir
+    (run / "snapshots" / "step-000010.pt").rename(run / "snapshots" / "step-99.pt")
+    found = checkpoints(run)
+    assert [p.name for p in found] == ["step-99.pt", "step-000020.pt", "step-000030.pt", "best.pt"]
+    assert [read_checkpoint(p)["step"] for p in found[:3]] == [10, 20, 30]

@@ -195,6 +195,11 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         lambda c, t: _train(c, t / "run", "--max-minutes", "0"),
         "--max-minutes must be > 0",
     ),
+    (
+        "train-snapshot-every-negative",
+        lambda c, t: _train(c, t / "run", "--snapshot-every", "-5"),
+        "--snapshot-every must be ≥ 0",
+    ),
     ("train-max-minutes-negative", lambda c, t: _train(c, t / "run", "--max-minutes", "-1"), "must be > 0"),
     (
         "train-resume-without-last",

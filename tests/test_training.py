@@ -69,6 +69,27 @@ def test_resume_after_kill_equals_uninterrupted_run(cache, tmp_path):
     assert logged == [r["step"] for r in _rows(tmp_path / "a") if "loss" in r]  # no duplicate or lost rows
 
 
+def test_snapshots_keep_each_steps_weights(cache, tmp_path):
+    """--snapshot-every 4 of 8 steps: step-4 holds what a 4-step run ends with, step-8 what last.pt holds."""
+    torch.set_num_threads(1)
+    cfg = dataclasses.replace(make_config("tiny"), iterations=8, ckpt_every=4, val_every=4, log_every=2)
+    train(cache, cfg, tmp_path / "a", device="cpu", snapshot_every=4)
+    snaps = sorted(p.name for p in (tmp_path / "a" / "snapshots").iterdir())
+    assert snaps == ["step-000004.pt", "step-000008.pt"]
+    s4, s8 = (read_checkpoint(tmp_path / "a" / "snapshots" / n) for n in snaps)
+    last = read_checkpoint(tmp_path / "a" / "last.pt")
+    short = read_checkpoint(
+        train(cache, dataclasses.replace(cfg, iterations=4), tmp_path / "b", device="cpu").run_dir / "last.pt"
+    )
+    assert (s4["step"], s8["step"]) == (4, 8) and not (tmp_path / "b" / "snapshots").exists()
+    for k, v in s4["model_state"].items():
+        assert torch.equal(v, short["model_state"][k]), k
+        assert torch.equal(s8["model_state"][k], last["model_state"][k]), k
+    assert any(not torch.equal(v, s8["model_state"][k]) for k, v in s4["model_state"].items())
+    with pytest.raises(PoseregError, match="snapshot interval"):
+        train(cache, cfg, tmp_path / "c", device="cpu", snapshot_every=-1)
+
+
 def test_init_starts_a_new_run_from_another_checkpoints_weights(cache, tmp_path):
     torch.set_num_threads(1)
     cfg = dataclasses.replace(make_config("tiny"), iterations=4, ckpt_every=2, val_every=4, log_every=1)

@@ -3,7 +3,8 @@
     posereg train --data CACHE|BOP_ROOT --model dcp-mn --preset tiny|cpu|paper --out RUN_DIR [options]
     posereg train --render MODELS|BOP_ROOT [--render ...] [--procedural N] --preset long --out RUN_DIR
 
-Writes RUN_DIR/{last.pt, best.pt, metrics.jsonl, metrics.csv, config.json, summary.json}; a BOP root is
+Writes RUN_DIR/{last.pt, best.pt, metrics.jsonl, metrics.csv, config.json, summary.json} (and
+RUN_DIR/snapshots/ with ``--snapshot-every``); a BOP root is
 first turned into RUN_DIR/cache with :func:`posereg.data.prepare.build_cache` (reused on ``--resume``).
 Multi-GPU: ``torchrun --nproc_per_node G -m posereg train ...`` (only rank 0 writes and prints).
 """
@@ -171,6 +172,9 @@ def train(
     workers: int = typer.Option(0, "--workers", help="DataLoader worker processes."),
     split: str = typer.Option(None, "--split", help="BOP root only: training split (default: preset's)."),
     max_minutes: float = typer.Option(None, "--max-minutes", help="Stop (validate + checkpoint) after this."),
+    snapshot_every: int = typer.Option(
+        0, "--snapshot-every", help="Also keep RUN_DIR/snapshots/step-N.pt every N steps (0: none)."
+    ),
     fpfh_radius_normal: float = typer.Option(None, "--fpfh-radius-normal", help="idam-fpfh: normals, m."),
     fpfh_radius_feature: float = typer.Option(None, "--fpfh-radius-feature", help="idam-fpfh: FPFH, m."),
 ) -> None:
@@ -182,6 +186,8 @@ def train(
         raise input_error(None, f"--workers must be ≥ 0, got {workers}")
     if max_minutes is not None and not max_minutes > 0:  # 0 is not "no limit": leave the option out
         raise input_error(None, f"--max-minutes must be > 0, got {max_minutes}")
+    if snapshot_every < 0:
+        raise input_error(None, f"--snapshot-every must be ≥ 0, got {snapshot_every}")
     radii = None
     if fpfh_radius_normal is not None or fpfh_radius_feature is not None:
         from posereg.models.config import ModelConfig
@@ -243,6 +249,7 @@ def train(
             max_seconds=None if max_minutes is None else max_minutes * 60,
             callback=on_step,
             check=check_cache,
+            snapshot_every=snapshot_every,
         )
     if not main_rank:
         return

@@ -13,6 +13,12 @@ from posereg.errors import input_error
 from posereg.fsutil import atomic_write, clean_stale_temps, file_lock
 
 RUN_FILES = ("last.pt", "best.pt", "metrics.jsonl", "metrics.csv", "config.json", "summary.json")
+SNAPSHOTS = "snapshots"  # RUN_DIR/snapshots/step-NNNNNN.pt, kept with `train --snapshot-every`
+
+
+def snapshot_path(run_dir: Path, step: int) -> Path:
+    """Where a run keeps its checkpoint of ``step`` (beside last.pt, never overwritten by a later step)."""
+    return run_dir / SNAPSHOTS / f"step-{step:06d}.pt"
 
 
 def check_writable(run_dir: Path) -> None:
@@ -34,6 +40,8 @@ def claim(run_dir: Path, resume: bool) -> Iterator[None]:
     with file_lock(run_dir / ".lock", run_dir):
         for name in RUN_FILES:
             clean_stale_temps(run_dir / name)
+        for stale in (run_dir / SNAPSHOTS).glob(".step-*.tmp"):
+            stale.unlink(missing_ok=True)
         metrics = run_dir / "metrics.jsonl"
         if resume and not (run_dir / "last.pt").exists() and metrics.is_file() and metrics.stat().st_size:
             raise input_error(

@@ -46,7 +46,7 @@ from posereg.training.distributed import (
     dist_from_env,
 )
 from posereg.training.presets import TrainConfig
-from posereg.training.run_dir import RUN_FILES, MetricsLog, claim  # noqa: F401 (RUN_FILES, re-exported)
+from posereg.training.run_dir import RUN_FILES, MetricsLog, claim, snapshot_path  # noqa: F401 (RUN_FILES, re-exported)
 from posereg.training.validation import summarize
 
 
@@ -150,6 +150,7 @@ def train(
     max_seconds: float | None = None,
     callback: Callable[[dict], None] | None = None,
     check: PairCache | None = None,
+    snapshot_every: int = 0,
 ) -> TrainResult:
     """Train ``config`` on ``data`` into ``run_dir``; ``callback`` gets a dict after every step.
 
@@ -157,14 +158,18 @@ def train(
     init: a checkpoint whose weights the run starts from (ignored when ``resume`` continues a run).
     check: a cache (e.g. real frames) also scored at every validation, logged as ``check_*``.
     max_seconds: stop (validate + checkpoint) after this long; must be > 0 (None: no limit).
+    snapshot_every: also keep a checkpoint every this many steps as RUN_DIR/snapshots/step-NNNNNN.pt
+    (0: none), for scoring the run against its training steps later (``bench/ar_curve.py``).
 
     Rank 0 holds an advisory lock on RUN_DIR/.lock for the whole run, so a second run on the same
     folder fails at once, and removes the temp files a killed run left."""
     run_dir = Path(run_dir)
     if max_seconds is not None and not max_seconds > 0:
         raise PoseregError(f"the time limit must be > 0 seconds, got {max_seconds}")
+    if snapshot_every < 0:
+        raise PoseregError(f"the snapshot interval must be ≥ 0 steps, got {snapshot_every}")
     with claim(run_dir, resume) if dist_from_env().main else contextlib.nullcontext():
-        options = TrainOptions(device, resume, init, workers, max_seconds, callback, check)
+        options = TrainOptions(device, resume, init, workers, max_seconds, callback, check, snapshot_every)
         return Trainer(data, config, run_dir, options).run()
 
 
@@ -178,6 +183,7 @@ class TrainOptions(NamedTuple):
     max_seconds: float | None = None
     callback: Callable[[dict], None] | None = None
     check: PairCache | None = None
+    snapshot_every: int = 0
 
 
 class Trainer:
@@ -194,6 +200,7 @@ class Trainer:
     ):
         self.data, self.run_dir = data, Path(run_dir)
         self.max_seconds, self.callback = options.max_seconds, options.callback
+        self.snapshot_every = options.snapshot_every
         self.dinfo = dist_from_env()
         self.dev = self._setup_device(options.device)
         self.last_path, self.best_path = self.run_dir / "last.pt", self.run_dir / "best.pt"
@@ -363,6 +370,8 @@ class Trainer:
             self.last_val = self.validate(step)
         if main and (step % config.ckpt_every == 0 or validated):
             self.checkpoint(self.last_path, step)
+        if main and self.snapshot_every and step % self.snapshot_every == 0:
+            self.checkpoint(snapshot_path(self.run_dir, step), step)
         if self.callback is not None and main:
             self.callback(
                 {
