@@ -1,14 +1,12 @@
 """The network alone's AR against training hours: every snapshot of a run scored on the bench's real sets.
 
-    python -m bench.ar_curve RUN_DIR [RUN_DIR ...] --out docs/ar-curve.png [--sets ycbv,lmo]
-        [--work work/bench-eval] [--reference posereg/weights/dcp-mn.pt]
+    python -m bench.ar_curve RUN_DIR [RUN_DIR ...] --out docs/ar-curve.png [--sets ycbv,lmo] [--x steps]
 
-Reads RUN_DIR/snapshots/*.pt (``posereg train --snapshot-every N``) and RUN_DIR/best.pt, runs each as the
-bench's network-alone row (24 hypotheses, the shipped refinement passes, no ICP) on the chosen test sets of
-``--work`` (eval mode: its synthetic and clutter sets are made there once), and writes a PNG with one panel
-per set and a markdown table beside it (OUT with .md). Scores are cached in OUT with .json, keyed by
-checkpoint and step, so a rerun scores only new snapshots. Hours come from the run's metrics.jsonl
-(``bench/plot_training.py``'s count: training time at the logged throughput, which a loaded machine lowers).
+RUN_DIR/snapshots/*.pt (``train --snapshot-every N``) and best.pt run as the bench's network-alone row (24
+hypotheses, the refinement passes, no ICP) on the test sets of ``--work`` (eval mode; its synthetic sets are
+made there once) → a PNG, one panel per set, and OUT.md beside it. Scores are cached in OUT.json by checkpoint
+and step, so a rerun scores only new snapshots. Hours: ``bench/plot_training.py``'s count from metrics.jsonl
+(training time at the logged throughput, which a loaded machine lowers).
 """
 
 from __future__ import annotations
@@ -69,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         "--reference", default=None, help="a checkpoint drawn as a line (default: the shipped one)"
     )
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--x", choices=("hours", "steps"), default="hours", help="the plot's x axis")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     wanted = [SETS[s] for s in args.sets.split(",") if s in SETS]
@@ -100,12 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     for ax, ts in zip(axes[0], sets, strict=True):
         for name, points in curves.items():
             snaps = [p for p in points if p[3] != "best.pt"]
-            ax.plot([p[1] for p in snaps], [p[2][ts.name] for p in snaps], "o-", label=name)
+            xs = [p[1] if args.x == "hours" else p[0] for p in snaps]
+            ax.plot(xs, [p[2][ts.name] for p in snaps], "o-", label=name)
         if ref:
             ax.axhline(ref[ts.name], color="k", ls=":", label=f"shipped ({reference.name})")
         if ts.name in TARGETS:
             ax.axhline(TARGETS[ts.name], color="r", ls="--", label="target")
-        ax.set(xlabel="training hours", ylabel="AR, network alone", title=ts.name)
+        ax.set(xlabel="training " + args.x, ylabel="AR, network alone", title=ts.name)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=8)
     fig.tight_layout()
