@@ -174,7 +174,7 @@ def write_report(
             if isinstance(b, dict)
             else str(b)
         )
-        wall = s.get("wall_seconds", s.get("wall_s"))
+        wall = s.get("run_wall_seconds") or s.get("wall_seconds", s.get("wall_s"))  # a resumed run: all of it
         cpu = s.get("cpu_s")
         origin = s.get("init")  # a fine-tune: steps of its init + its own (wall and CPU: its own)
         step = f"{origin['step']} + {s.get('step', '–')}" if origin else s.get("step", "–")

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import shutil
 import time
 
 import pytest
@@ -54,6 +55,7 @@ def test_resume_after_kill_equals_uninterrupted_run(cache, tmp_path):
     with pytest.raises(_Killed):
         train(cache, cfg, tmp_path / "b", device="cpu", callback=kill_at_10)
     assert read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 8
+    shutil.copy(tmp_path / "b" / "last.pt", tmp_path / "b" / "snap8.pt")
     with pytest.raises(PoseregError, match="--resume"):
         train(cache, cfg, tmp_path / "b", device="cpu")  # refuses to overwrite a run silently
     steps = []
@@ -67,6 +69,13 @@ def test_resume_after_kill_equals_uninterrupted_run(cache, tmp_path):
         assert torch.allclose(v, b["model_state"][k], atol=1e-6), k
     logged = [r["step"] for r in _rows(tmp_path / "b") if "loss" in r]
     assert logged == [r["step"] for r in _rows(tmp_path / "a") if "loss" in r]  # no duplicate or lost rows
+    # summary.json counts the whole run: the resumed segment plus the 8 steps before the kill
+    sa, sb = (json.loads((tmp_path / r / "summary.json").read_text()) for r in ("a", "b"))
+    assert sa["run_train_seconds"] == pytest.approx(sa["train_seconds"], rel=1e-6)
+    assert sb["run_train_seconds"] > sb["train_seconds"] > 0 and sb["run_wall_seconds"] > sb["wall_seconds"]
+    assert sb["run_train_seconds"] - sb["train_seconds"] == pytest.approx(
+        read_checkpoint(tmp_path / "b" / "snap8.pt")["run_train_seconds"], rel=1e-6
+    )
 
 
 def test_snapshots_keep_each_steps_weights(cache, tmp_path):

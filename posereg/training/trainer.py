@@ -251,6 +251,8 @@ class Trainer:
         )
         self.start, self.skipped, self.best, self.best_metrics = 0, 0, None, None
         self.origin: dict | None = None  # {"checkpoint", "step"} of a fine-tune
+        # training and wall seconds of the run's earlier segments (None: resumed from an older checkpoint)
+        self.earlier: tuple[float, float] | None = (0.0, 0.0)
 
     def _restore(self, ckpt: dict | None, init: str | Path | None) -> None:
         """Continue ``ckpt`` (weights, Adam, step, skipped steps, best, torch RNG), or start from ``init``'s
@@ -263,6 +265,8 @@ class Trainer:
             self.best_metrics = ckpt.get("best_metrics")
             self.best = _score(self.best_metrics) if self.best_metrics else None
             torch.set_rng_state(ckpt["torch_rng"])
+            spent = (ckpt.get("run_train_seconds"), ckpt.get("run_wall_seconds"))
+            self.earlier = None if None in spent else (float(spent[0]), float(spent[1]))
         elif init is not None:
             first = read_checkpoint(init)
             if first.get("model_config") != self.config.model.to_dict():
@@ -302,7 +306,14 @@ class Trainer:
 
     # --- the run ----------------------------------------------------------------------------------
 
+    def run_seconds(self) -> tuple[float | None, float | None]:
+        """(training, wall) seconds of the whole run to now, its resumed segments included (None: unknown)."""
+        if self.earlier is None:
+            return None, None
+        return self.earlier[0] + self.train_time, self.earlier[1] + time.perf_counter() - self.t0
+
     def checkpoint(self, path: Path, step: int) -> None:
+        run_train, run_wall = self.run_seconds()
         save_checkpoint(
             path,
             self.model,
@@ -314,6 +325,8 @@ class Trainer:
             best_metrics=self.best_metrics,
             torch_rng=torch.get_rng_state(),
             init=self.origin,
+            run_train_seconds=run_train,
+            run_wall_seconds=run_wall,
         )
 
     def validate(self, step: int) -> dict:
@@ -387,7 +400,7 @@ class Trainer:
 
     def run(self) -> TrainResult:
         """The loop from the run's first step to ``iterations`` or the time limit; then summary.json."""
-        t0 = time.perf_counter()
+        self.t0 = t0 = time.perf_counter()
         self.train_time, self.done, self.step, self.last_val = 0.0, 0, self.start, None
         self.window: list[float] = []
         self.wait_time = 0.0  # of train_time: the optimizer waiting for the next batch
@@ -409,6 +422,7 @@ class Trainer:
     def _finish(self, seconds: float) -> TrainResult:
         sps = self.done * self.per_step / max(self.train_time, 1e-9)
         wait = self.wait_time / max(self.train_time, 1e-9)
+        run_train, run_wall = self.run_seconds()
         if self.dinfo.main:
             write_json(
                 self.run_dir / "summary.json",
@@ -419,6 +433,8 @@ class Trainer:
                     "data_wait_fraction": wait,
                     "train_seconds": self.train_time,
                     "wall_seconds": seconds,
+                    "run_train_seconds": run_train,  # the whole run's, across --resume segments
+                    "run_wall_seconds": run_wall,
                     "best": self.best_metrics,
                     "last_val": self.last_val,
                     "device": str(self.dev),
