@@ -12,6 +12,7 @@ and step, so a rerun scores only new snapshots. Hours: ``bench/plot_training.py`
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from pathlib import Path
@@ -30,16 +31,22 @@ SETS = {"ycbv": "YCB-V (real)", "lmo": "LM-O (real, 1 frame)", "synth": "Synthet
 TARGETS = {"YCB-V (real)": 0.45, "LM-O (real, 1 frame)": 0.60}  # issue #20's network-alone targets
 
 
+@functools.cache
+def step_of(ckpt: Path) -> int:
+    """The step a checkpoint holds (each file is read once per process)."""
+    return int(read_checkpoint(ckpt)["step"])
+
+
 def checkpoints(run: Path) -> list[Path]:
-    """The run's snapshots in step order, then best.pt (when it is not one of them)."""
-    snaps = sorted((run / "snapshots").glob("step-*.pt"), key=lambda p: read_checkpoint(p)["step"])
+    """The run's snapshots in the order of the steps they hold, then best.pt."""
+    snaps = sorted((run / "snapshots").glob("step-*.pt"), key=step_of)
     best = run / "best.pt"
     return snaps + ([best] if best.is_file() else [])
 
 
 def score(ckpt: Path, sets: list, work: Path, cache: dict, cache_path: Path) -> dict[str, float]:
     """AR of ``ckpt`` alone on each set, from ``cache`` when it holds (path, step, set)."""
-    step = int(read_checkpoint(ckpt)["step"])
+    step = step_of(ckpt)
     out = {}
     for ts in sets:
         key = f"{ckpt}|{step}|{ts.name}"
@@ -84,11 +91,11 @@ def main(argv: list[str] | None = None) -> int:
     cache = json.loads(cache_path.read_text()) if cache_path.is_file() else {}
     curves: dict[str, list[tuple[int, float, dict]]] = {}
     for run in args.runs:
-        val, log = rows(run)
+        _, log = rows(run)
         batch = json.loads((run / "config.json").read_text())["batch_size"]
         points = []
         for ckpt in checkpoints(run):
-            step = int(read_checkpoint(ckpt)["step"])
+            step = step_of(ckpt)
             ar = score(ckpt, sets, args.work, cache, cache_path)
             points.append((step, hours_at(step, log, batch), ar, ckpt.name))
             print(f"{run.name} step {step}: " + ", ".join(f"{k} {v:.3f}" for k, v in ar.items()), flush=True)
