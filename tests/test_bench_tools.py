@@ -82,3 +82,46 @@ def test_ar_curve_takes_a_runs_snapshots_in_step_order_then_best(tmp_path):
     found = checkpoints(run)
     assert [p.name for p in found] == ["step-99.pt", "step-000020.pt", "step-000030.pt", "best.pt"]
     assert [read_checkpoint(p)["step"] for p in found[:3]] == [10, 20, 30]
+
+
+def test_twin_of_a_rendered_split_is_the_split_and_noise_stays_on_the_objects(tmp_path):
+    """The clean twin of an image that is itself a render over a wall gives back its depth and visible
+    masks; the noisy twin changes object pixels only, the same way for the same seed."""
+    import numpy as np
+    from tiny_bop import _pose, _write_scene, write_models
+
+    from bench.twin import write_twin
+    from posereg.bop import io
+    from posereg.bop.dataset import BopDataset
+
+    root = tmp_path / "ds"
+    write_models(root)
+    scene = root / "test" / "000000"
+    objs = [(1, _pose(450, x=-70)), (2, _pose(500, x=60, angles=(1.0, 0.5, -0.6)))]
+    _write_scene(scene, {0: objs}, depth_scale=0.1)
+    depth_png = scene / "depth" / "000000.png"
+    real = io.read_depth(depth_png, 0.1)
+    wall = real == 0
+    io.write_depth(depth_png, np.where(wall, 1200.0, real), 0.1)  # a wall behind the objects
+    real = io.read_depth(depth_png, 0.1)
+    ds = BopDataset(root, "synth")
+
+    clean = write_twin(ds, "test", tmp_path / "clean" / "ds", "clean")
+    twin = io.read_depth(clean / "test" / "000000" / "depth" / "000000.png", 0.1)
+    np.testing.assert_allclose(twin, real, atol=0.051)  # 0.1 mm units: rounding only
+    for k in range(2):
+        name = f"000000_{k:06d}.png"
+        got = io.read_mask(clean / "test" / "000000" / "mask_visib" / name)
+        assert (got == io.read_mask(scene / "mask_visib" / name)).all()
+    assert BopDataset(clean, "synth").scene_gt("test", 0)[0][1].obj_id == 2  # GT linked, not copied
+    assert (clean / "models").is_symlink()
+
+    noisy = [write_twin(ds, "test", tmp_path / d / "ds", "noisy") for d in ("n1", "n2")]
+    a, b = (io.read_depth(n / "test" / "000000" / "depth" / "000000.png", 0.1) for n in noisy)
+    assert (a == b).all()  # deterministic
+    assert (a[wall] == 1200.0).all()  # the background is the image's own
+    obj = ~wall
+    changed = obj & (a != real)
+    assert changed.sum() > 0.5 * obj.sum()  # axial noise on nearly every object pixel
+    kept = obj & (a > 0)
+    assert np.median(np.abs(a[kept] - real[kept])) < 5.0  # a sensor's noise, not another surface
