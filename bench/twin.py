@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{variant}: twin written in {time.perf_counter() - t0:.0f} s", flush=True)
         dataset = BopDataset(root, real.name)
         for name in methods:
-            csv = args.work / "results" / f"{variant}_{name.replace('+', '-')}.csv"
+            csv = args.work / "results" / f"{real.name}-{args.split}" / f"{variant}_{name.replace('+', '-')}.csv"
             csv.parent.mkdir(parents=True, exist_ok=True)
             if csv.exists():
                 csv.unlink()
