@@ -29,6 +29,7 @@ from posereg.fsutil import atomic_write
 from posereg.geometry.render import DepthRenderer
 from posereg.metrics import evaluate
 from posereg.metrics.bootstrap import ar_difference
+from posereg.metrics.evaluate import Scores
 from posereg.synth.noise import SensorNoise, apply_sensor_noise, misalign_mask
 from posereg.weights import shipped_checkpoint
 
@@ -127,7 +128,8 @@ def main(argv: list[str] | None = None) -> int:
     methods, variants = args.methods.split(","), args.variants.split(",")
     if "real" not in variants:
         variants = ["real", *variants]  # the pairing's reference
-    scores: dict[tuple[str, str], object] = {}
+    scores: dict[tuple[str, str], Scores] = {}
+    results = args.work / "results" / f"{real.name}-{args.split}"
     for variant in variants:
         root = args.root if variant == "real" else args.work / variant / args.root.name
         if variant != "real":
@@ -136,7 +138,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{variant}: twin written in {time.perf_counter() - t0:.0f} s", flush=True)
         dataset = BopDataset(root, real.name)
         for name in methods:
-            csv = args.work / "results" / f"{real.name}-{args.split}" / f"{variant}_{name.replace('+', '-')}.csv"
+            csv = results / f"{variant}_{name.replace('+', '-')}.csv"
             csv.parent.mkdir(parents=True, exist_ok=True)
             if csv.exists():
                 csv.unlink()
