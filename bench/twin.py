@@ -1,6 +1,6 @@
 """Rendered twins of a real BOP split: how much of a method's error is the sensor, how much the method?
 
-    python -m bench.twin --root ../shared/data/ycbv-real/ycbv --split train_real --out docs/twin.md
+    python -m bench.twin --root ../shared/data/ycbv-real/ycbv --split train_real --out work/twin-ycbv.md
         [--methods net,net+icp,icp24+icp] [--checkpoint CKPT] [--variants real,clean,noisy] [--work work/twin]
 
 In every image, the annotated objects are ray-cast at their GT poses in the image's camera and laid over its
@@ -65,14 +65,22 @@ def twin_image(
     return np.where(on_object, measured, real_mm).astype(np.float32), masks
 
 
+def _link(target: Path, link: Path) -> None:
+    """``link`` → ``target``, replacing an older link (a twin rebuilt from another root)."""
+    if link.is_symlink():
+        link.unlink()
+    if not link.exists():
+        os.symlink(target, link)
+
+
 def write_twin(dataset: BopDataset, split: str, out: Path, variant: str, seed: int = 0) -> Path:
     """A BOP root at ``out`` for ``variant`` of ``split``: twin depth and mask_visib written, everything
     else (models, scene JSONs, targets) linked to ``dataset``. Returns the root."""
     src = dataset.root.resolve()
     out.mkdir(parents=True, exist_ok=True)
     for entry in src.iterdir():  # models, models_eval, test_targets_bop19.json, camera.json, ...
-        if entry.name != split and not (out / entry.name).exists():
-            os.symlink(entry, out / entry.name)
+        if entry.name != split:
+            _link(entry, out / entry.name)
     models = {}
     rng = np.random.default_rng([seed, 7])
     for sid in dataset.scene_ids(split):
@@ -80,8 +88,8 @@ def write_twin(dataset: BopDataset, split: str, out: Path, variant: str, seed: i
         for sub in ("depth", "mask_visib"):
             (scene_out / sub).mkdir(parents=True, exist_ok=True)
         for entry in scene_in.iterdir():
-            if entry.name not in ("depth", "mask_visib") and not (scene_out / entry.name).exists():
-                os.symlink(entry, scene_out / entry.name)
+            if entry.name not in ("depth", "mask_visib"):
+                _link(entry, scene_out / entry.name)
         gts = dataset.scene_gt(split, sid)
         for im_id, camera in sorted(dataset.scene_camera(split, sid).items()):
             gt = gts.get(im_id, [])
@@ -126,6 +134,13 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = args.checkpoint or shipped_checkpoint("dcp-mn")
     real = BopDataset(args.root)
     methods, variants = args.methods.split(","), args.variants.split(",")
+    unknown = [m for m in methods if m not in METHODS] + [v for v in variants if v not in VARIANTS]
+    if unknown:
+        print(f"unknown {unknown[0]!r}: methods are {METHODS}, variants {VARIANTS}", file=sys.stderr)
+        return 1
+    if checkpoint is None and any(m != "icp24+icp" for m in methods):
+        print("no shipped DCP-MN weights here: give --checkpoint", file=sys.stderr)
+        return 1
     if "real" not in variants:
         variants = ["real", *variants]  # the pairing's reference
     scores: dict[tuple[str, str], Scores] = {}
@@ -147,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{variant} {name}: AR {scores[variant, name].overall['ar']:.3f}", flush=True)
     lines = [
         f"{real.name} / {args.split}, {scores['real', methods[0]].n_targets} targets; "
-        f"network: {checkpoint.name}; every estimate scored against the real root, "
+        f"network: {checkpoint.name if checkpoint else '–'}; every estimate scored against the real root, "
         "differences paired over images against `real`.",
         "",
         "| method | " + " | ".join(variants) + " |",
