@@ -145,6 +145,7 @@ def main(argv: list[str] | None = None) -> int:
         variants = ["real", *variants]  # the pairing's reference
     scores: dict[tuple[str, str], Scores] = {}
     results = args.work / "results" / f"{real.name}-{args.split}"
+    results.mkdir(parents=True, exist_ok=True)
     for variant in variants:
         root = args.root if variant == "real" else args.work / variant / args.root.name
         if variant != "real":
@@ -154,7 +155,6 @@ def main(argv: list[str] | None = None) -> int:
         dataset = BopDataset(root, real.name)
         for name in methods:
             csv = results / f"{variant}_{name.replace('+', '-')}.csv"
-            csv.parent.mkdir(parents=True, exist_ok=True)
             if csv.exists():
                 csv.unlink()
             export_dataset(dataset, args.split, method_for(name, checkpoint), csv, seed=0)
