@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from test_pipeline import N_FAILURES, N_ROWS, validate_csv, write_tiny_bop
+from test_pipeline import N_FAILURES, N_ROWS, gt_error, validate_csv, write_tiny_bop
 
 from posereg.bop.dataset import BopDataset
 from posereg.bop.results import read_results
@@ -44,14 +44,16 @@ def test_export_writes_a_valid_csv_reports_failures_and_resumes(tiny_root, tmp_p
     assert csv.read_text() == before
 
 
-def test_export_to_a_file_with_refinement(tiny_root, tmp_path, capsys):
+def test_export_to_a_file_with_refinement_recovers_every_gt_pose(tiny_root, tmp_path, capsys):
     out = tmp_path / "x.csv"
-    rc = main(
-        ["bop-export", "--root", str(tiny_root), "--method", "icp+icp", "--out", str(out), "--workers", "2"]
-    )
-    assert rc == 0
-    assert len(read_results(out)) == N_ROWS
-    assert "icp" in capsys.readouterr().out
+    args = ["bop-export", "--root", str(tiny_root), "--method", "icp+icp", "--out", str(out)]
+    assert main([*args, "--hypotheses", "24", "--workers", "2"]) == 0
+    rows = read_results(out)
+    assert len(rows) == N_ROWS and "icp" in capsys.readouterr().out
+    errors = [gt_error(e) for e in rows]  # noise-free renders: ICP from the 24 hypotheses lands on the GT
+    assert all(r < 1.0 and t < 1.0 for r, t, _ in errors), errors
+    matched = sorted((e.im_id, i) for e, (*_, i) in zip(rows, errors, strict=True))
+    assert matched == [(0, 0), (0, 1), (1, 0), (1, 1)]  # image 1's two drills: each its own GT instance
 
 
 def test_export_writes_its_summary_as_json(tiny_root, tmp_path):

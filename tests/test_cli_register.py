@@ -282,7 +282,8 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
 
     mask = io.read_mask(frame["mask"])
     init = tmp_path / "init.json"
-    io.write_json(init, {"R": R_GT.tolist(), "t": T_GT.tolist()})
+    R0, t0 = axis_angle(np.array([1.0, -0.5, 0.3]), np.radians(6.0)) @ R_GT, T_GT + np.array([6.0, -4.0, 8.0])
+    io.write_json(init, {"R": R0.tolist(), "t": t0.tolist()})  # off the GT: ICP has to find it
     empty = np.zeros_like(mask)
     dets = tmp_path / "dets.json"
     entry = {"scene_id": 0, "image_id": 0, "category_id": 1, "bbox": [0, 0, 1, 1], "time": 0.1}
@@ -299,7 +300,11 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
     args = ["register", frame["depth"], dets, frame["model"], *common, "--detection-index", 1]
     assert run([*args, "--out", out_det]) == 0
     a, b = json.loads(out_png.read_text()), json.loads(out_det.read_text())
-    np.testing.assert_allclose(b["R"], a["R"]) and np.testing.assert_allclose(b["t"], a["t"])
+    np.testing.assert_allclose(b["R"], a["R"])
+    np.testing.assert_allclose(b["t"], a["t"])
+    for pose in (a, b):  # the same mask's cloud, so the same pose, and that pose is the GT
+        assert rotation_error_deg(np.array(pose["R"]), R_GT) < 1.0
+        assert np.linalg.norm(np.array(pose["t"]) - T_GT) < 2.0
     assert b["score"] == pytest.approx(0.8 * a["score"])  # the detector's confidence times the fit's
     capsys.readouterr()
     for extra, problem in (

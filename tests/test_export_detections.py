@@ -89,7 +89,35 @@ def test_shifted_eroded_detections_degrade_gracefully_and_scores_combine(root, t
     diameters = BopDataset(root, "tiny").models_info
     for (im, obj), errs in b.items():  # the mask pull follows the mask: ~0.1 d here, still a usable pose
         assert max(errs) < 0.15 * diameters[obj]["diameter"], (im, obj, errs)
-    assert all(e.score <= 0.6 + 1e-9 for e in read_results(tmp_path / "det.csv"))  # 0.6 × the fit's
+    # the score: 0.6 × the fit's (here every fit is 1.0: test_each_row_scores_its_detection_times_the_fit)
+    assert all(e.score == pytest.approx(0.6) for e in read_results(tmp_path / "det.csv"))
+
+
+def test_each_row_scores_its_detection_times_the_fit(root, tmp_path):
+    """Distinct detector confidences × a fit of 0.5 (CentroidPose): each row's score is exactly their
+    product, not their minimum or either alone."""
+    from test_pipeline import CentroidPose
+
+    from posereg.pipeline import export_dataset
+
+    dets = _detections(root, tmp_path / "dets.json")
+    for k, d in enumerate(dets):
+        d["score"] = 0.3 + 0.1 * k
+    (tmp_path / "dets.json").write_text(json.dumps(dets))
+    want: dict[tuple[int, int], list[float]] = {}
+
+    def seen(inst, r) -> None:
+        want.setdefault((inst.im_id, inst.obj_id), []).append(dets[inst.detection]["score"] * r.score)
+
+    out = tmp_path / "det.csv"
+    ds = BopDataset(root, "tiny")
+    export_dataset(ds, "test", CentroidPose(), out, detections=tmp_path / "dets.json", on_result=seen)
+    got: dict[tuple[int, int], list[float]] = {}
+    for e in read_results(out):
+        got.setdefault((e.im_id, e.obj_id), []).append(e.score)
+    assert got.keys() == want.keys() and len(got) == 3
+    for key, scores in got.items():
+        assert sorted(scores) == pytest.approx(sorted(want[key]), rel=1e-5), key
 
 
 def test_min_score_reports_targets_without_a_detection(root, tmp_path, capsys):

@@ -231,7 +231,10 @@ def test_precision_option(ckpt, obj):
     assert bf16.model.transformer.final_norm.weight.dtype == torch.bfloat16
     a, b = fp32.register(obj, y), bf16.register(obj, y)
     assert np.isfinite(b.R).all() and abs(np.linalg.det(b.R) - 1) < 1e-6 and np.isfinite(b.t).all()
-    assert abs(a.fitness - b.fitness) < 0.2  # same network up to rounding: similar alignment quality
+    # the same network up to bfloat16's rounding of the transformer: the same pose and fit, the confidence
+    # within 1 % (a random net's hard matches can flip on other draws; this one keeps them)
+    assert rotation_error_deg(a.R, b.R) < 0.2 and np.linalg.norm(a.t - b.t) < 0.1
+    assert a.fitness == b.fitness and b.score == pytest.approx(a.score, rel=0.01) and a.score != b.score
     with pytest.raises(PoseregError, match="precision"):
         LearnedMethod(ckpt, device="cpu", precision="half")
     with pytest.raises(PoseregError, match="threads"):

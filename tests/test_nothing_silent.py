@@ -47,7 +47,9 @@ def test_resume_is_per_target_and_keeps_one_time_per_image(tiny, tmp_path):
     rows = read_results(out)
     assert sorted((e.im_id, e.obj_id) for e in rows) == [(0, 1), (0, 2)]  # image 0's obj 2 is not lost
     assert sum(again.calls) == 1 and report.n_rows == 1
-    assert len({e.time for e in rows}) == 1 and rows[0].time == pytest.approx(2 * first[0].time, rel=0.5)
+    # BOP: one time per image, the earlier run's instance plus this run's (its cloud and its network)
+    assert len({e.time for e in rows}) == 1
+    assert rows[0].time == pytest.approx(first[0].time + report.stage_seconds["total"][0], abs=2e-6)
     record = json.loads(sidecar_path(out).read_text())
     assert record["run"]["method"] == "centroid" and [0, 0, 2] in record["done"]
 

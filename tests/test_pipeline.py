@@ -115,6 +115,14 @@ class CentroidPose(RegistrationMethod):
         return super().register_batch(models, targets, inits, views)
 
 
+def gt_error(e) -> tuple[float, float, int]:
+    """(rotation error °, translation error mm, GT index) of a row against the nearest GT instance of its
+    object in POSES (nearest by translation)."""
+    gts = [(i, R, np.array(t)) for i, (o, R, t) in enumerate(POSES[e.im_id]) if o == e.obj_id]
+    i, R, t = min(gts, key=lambda g: np.linalg.norm(e.t - g[2]))
+    return rotation_error_deg(e.R, R), float(np.linalg.norm(e.t - t)), i
+
+
 def validate_csv(path: Path, ds: BopDataset) -> list:
     """Header, 9 + 3 finite numbers per row (read_results checks), ids in the targets, one time per image."""
     assert path.read_text().splitlines()[0] == ",".join(HEADER)
@@ -149,12 +157,7 @@ def test_export_with_ransac_icp_recovers_poses_and_reports_failures(tiny, tmp_pa
     assert seen[-1] == (4, 4) and report.n_images == 4
     # inst_count 2: both instances of obj 1 in image 1, each matching one GT pose; RANSAC(FPFH) may flip the
     # near-symmetric jug end over end (which one depends on the cloud's draw), so 3 of the 4 rotations
-    right = 0
-    for e in rows:
-        gts = [(R, np.array(t)) for o, R, t in POSES[e.im_id] if o == e.obj_id]
-        best = min(gts, key=lambda g: np.linalg.norm(e.t - g[1]))
-        right += rotation_error_deg(e.R, best[0]) < 2.0 and np.linalg.norm(e.t - best[1]) < 5.0
-    assert right >= 3
+    assert sum(r < 2.0 and t < 5.0 for r, t, _ in map(gt_error, rows)) >= 3
     assert sorted((e.im_id, e.obj_id) for e in rows) == [(0, 1), (0, 2), (1, 1), (1, 1)]
     # failures: reported with reasons, no rows
     reasons = {(f.im_id, f.obj_id): f.reason for f in report.failures}
@@ -235,16 +238,24 @@ LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo-real" / "lm
 
 
 @pytest.mark.skipif(not LMO.is_dir(), reason="needs ../shared/data/lmo-real")
-def test_ransac_icp_export_on_the_real_lmo_frame(tmp_path):
+def test_icp24_export_on_the_real_lmo_frame_finds_most_gt_poses(tmp_path):
+    from posereg.metrics import evaluate
+
     ds = BopDataset(LMO, "lmo")
-    out = tmp_path / "ransac-icp_lmo-test.csv"
-    report = export_dataset(ds, "test", make_method("ransac+icp"), out)
+    out = tmp_path / "icp-icp_lmo-test.csv"
+    report = export_dataset(ds, "test", make_method("icp+icp", hypotheses=24), out)
     rows = validate_csv(out, ds)
     assert sorted(e.obj_id for e in rows) == [1, 5, 6, 8, 9, 10, 11, 12]
     assert report.failures == []
     assert all(0.0 <= e.score <= 1.0 and e.time > 0 for e in rows)
-    # poses sit in front of the camera, inside the 1 m scene
-    assert all(500.0 < e.t[2] < 1500.0 for e in rows)
+    gts = {g.obj_id: g for g in ds.scene_gt("test", rows[0].scene_id)[rows[0].im_id]}
+    right = [
+        e.obj_id
+        for e in rows
+        if rotation_error_deg(e.R, gts[e.obj_id].R) < 5.0 and np.linalg.norm(e.t - gts[e.obj_id].t) < 10.0
+    ]
+    assert len(right) >= 5, right  # 5, 6, 8, 9, 12 (BENCHMARKS-eval: AR 0.750)
+    assert evaluate(rows, ds, "test").overall["ar"] >= 0.70
 
 
 def test_on_result_sees_every_registered_instance(tiny, tmp_path):
