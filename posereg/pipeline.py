@@ -43,8 +43,10 @@ def estimate_pose(
     init: np.ndarray | None = None,
     rng: np.random.Generator | None = None,
     where: str = "instance",
+    rgb: np.ndarray | None = None,
 ) -> RegistrationResult:
-    """Pose of ``model`` in one frame. depth_mm: (H, W) mm, 0 = missing; mask: (H, W) bool; K: (3, 3).
+    """Pose of ``model`` in one frame. depth_mm: (H, W) mm, 0 = missing; mask: (H, W) bool; K: (3, 3);
+    rgb: (H, W, 3) the colour image in the depth frame, if any (the verification then matches colour).
 
     The result's timings gain 'cloud' (target-cloud construction).
     """
@@ -55,7 +57,7 @@ def estimate_pose(
     t0 = time.perf_counter()
     target = target_cloud(depth_mm, mask, K, model.size, rng, params, where=where)  # (N, 3) mm
     cloud_s = time.perf_counter() - t0
-    res = method.register(model, target, init, View(depth_mm, mask, K))
+    res = method.register(model, target, init, View(depth_mm, mask, K, rgb))
     _check_finite(res, where)
     res.timings = {"cloud": cloud_s, **res.timings}
     return res
@@ -224,8 +226,10 @@ def _prepare_image(
     params: CloudParams,
     seed: int,
     detections: DetectionIndex | None = None,
+    colour: bool = False,
 ) -> _Prepared:
-    """Load depth, masks and models of one image and build every instance's target cloud."""
+    """Load depth, masks and models of one image and build every instance's target cloud; with ``colour``
+    also the image's rgb/ (or gray/) file, when it has one."""
     sid, im = targets[0].scene_id, targets[0].im_id
     prep = _Prepared(sid, im, [], [], len(targets), list(targets))
     try:
@@ -238,6 +242,8 @@ def _prepare_image(
         depth = dataset.depth(split, sid, im, cam)  # (H, W) mm
         io.check_K(cam.K, depth.shape[1], depth.shape[0], f"scene {sid} image {im} cam_K")
         infos = (files.gt_info(sid) or {}).get(im)
+        rgb_path = dataset.colour_path(split, sid, im) if colour else None
+        rgb = None if rgb_path is None else io.read_colour(rgb_path, depth.shape)  # (H, W, 3)
     except PoseregError as e:
         prep.failures += [Failure(sid, im, t.obj_id, -1, str(e)) for t in targets]
         return prep
@@ -253,7 +259,7 @@ def _prepare_image(
                 y = target_cloud(
                     depth, mask, cam.K, model.size, instance_seed(seed, inst), params, where=str(inst)
                 )
-                prep.items.append((inst, y, time.perf_counter() - t0, View(depth, mask, cam.K)))
+                prep.items.append((inst, y, time.perf_counter() - t0, View(depth, mask, cam.K, rgb)))
             except PoseregError as e:
                 prep.failures.append(Failure(sid, im, t.obj_id, inst.gt_index, str(e), inst.detection))
     return prep
@@ -389,6 +395,7 @@ def export_dataset(
     provenance: dict | None = None,
     detections: str | Path | None = None,
     min_score: float | None = None,
+    colour: bool = True,
 ) -> ExportReport:
     """Register every target of ``split`` and write a BOP results CSV; see the module docstring.
 
@@ -400,6 +407,7 @@ def export_dataset(
     targets are done: ``resume`` skips those and refuses another run's CSV; a lock fails a second writer at
     once. ``detections``: a BOP detections JSON whose masks stand for the GT masks (each detection of the
     object at or above ``min_score``, scored by :func:`combined_score`); a target with none is a failure.
+    ``colour``: hand each image's rgb/ (or gray/) file to the method, when the split has one (recorded).
     """
     out_csv = Path(out_csv)
     if workers < 1 or batch_size < 1:
@@ -414,6 +422,8 @@ def export_dataset(
         check_detections(index, dataset, split)
     if index is not None:
         provenance = {**(provenance or {}), "detections": index.digest, "min_score": min_score}
+    colour = colour and uses_colour(method) and _has_colour(dataset, split)
+    provenance = {**(provenance or {}), "colour": colour}
     run = _run_identity(dataset, split, method, params, seed, provenance)
     with file_lock(lock_path(out_csv), out_csv):
         for p in (out_csv, sidecar_path(out_csv)):
@@ -435,7 +445,20 @@ def export_dataset(
             progress,
             on_result,
             index,
+            colour,
         )
+
+
+def uses_colour(method: RegistrationMethod) -> bool:
+    """Whether ``method`` reads a view's colour image: a verification (``+icp``) that weighs colour."""
+    config = getattr(method, "config", None)
+    return float(getattr(config, "colour_weight", 0.0)) > 0.0
+
+
+def _has_colour(dataset: BopDataset, split: str) -> bool:
+    """Whether any scene of the split has an rgb/ or gray/ folder (then images are read with the depth)."""
+    d = dataset.split_dir(split)
+    return any((s / k).is_dir() for s in d.iterdir() if s.is_dir() for k in ("rgb", "gray"))
 
 
 def check_detections(index: DetectionIndex, dataset: BopDataset, split: str) -> None:
@@ -481,6 +504,7 @@ def _export_locked(
     progress: Callable[[int, int], None] | None,
     on_result: Callable[[Instance, RegistrationResult], None] | None,
     detections: DetectionIndex | None = None,
+    colour: bool = False,
 ) -> ExportReport:
     """:func:`export_dataset` once the lock is held and the earlier run's rows are known."""
     by_image = {
@@ -505,7 +529,7 @@ def _export_locked(
         model(obj_id)
 
     def prepare(key: tuple[int, int]) -> _Prepared:
-        return _prepare_image(dataset, split, files, by_image[key], model, params, seed, detections)
+        return _prepare_image(dataset, split, files, by_image[key], model, params, seed, detections, colour)
 
     pool = ThreadPoolExecutor(workers) if workers > 1 else None
     prepared = pool.map(prepare, todo) if pool else map(prepare, todo)

@@ -126,6 +126,14 @@ class BopDataset:
                 return base.with_suffix(ext)
         return base.with_suffix(".png")
 
+    def colour_path(self, split: str, scene_id: int, im_id: int) -> Path | None:
+        """The image's rgb/ (else gray/) file, or None when the split has neither for it."""
+        for kind in ("rgb", "gray"):
+            p = self.image_path(split, scene_id, im_id, kind)
+            if p.is_file():
+                return p
+        return None
+
     def mask_path(self, split: str, scene_id: int, im_id: int, gt_index: int, visib: bool = True) -> Path:
         kind = "mask_visib" if visib else "mask"
         return self.scene_dir(split, scene_id) / kind / f"{im_id:06d}_{gt_index:06d}.png"

@@ -125,7 +125,8 @@ def read_models_info(path: str | Path) -> dict[int, dict]:
 
 
 def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> ObjectModel:
-    """Read a PLY mesh (mm) with trimesh; ``info`` is its models_info entry (diameter, symmetries)."""
+    """Read a mesh (mm) with trimesh: PLY (with vertex colours or a texture), OBJ + MTL, …; ``info`` is its
+    models_info entry (diameter, symmetries). Its colour, if any, rides along as ``ObjectModel.colour``."""
     import trimesh
 
     path = Path(path)
@@ -155,7 +156,19 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
         symmetries_discrete=list(info.get("symmetries_discrete", [])),
         symmetries_continuous=list(info.get("symmetries_continuous", [])),
         path=path,
+        colour=_mesh_colour(path, mesh),
     )
+
+
+def _mesh_colour(path: Path, mesh: Any):
+    """The mesh's colour (:func:`posereg.geometry.colour.from_trimesh`); a colour that cannot be read
+    (a texture file missing, a broken image) is one line naming the file."""
+    from posereg.geometry.colour import from_trimesh
+
+    try:
+        return from_trimesh(mesh)
+    except Exception as e:  # PIL and trimesh raise many types on broken textures
+        raise input_error(path, f"cannot read the mesh's colour ({type(e).__name__}: {e})") from None
 
 
 # The mesh's own diameter may differ from models_info.json's (another vertex set, rounding), never by
@@ -363,6 +376,28 @@ def read_depth(path: str | Path, depth_scale: float = 1.0) -> np.ndarray:
     return img.astype(np.float32) * np.float32(depth_scale)
 
 
+def read_colour(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """A colour or grey image (8 or 16 bit) → (H, W, 3) RGB, uint8 or float32 in [0, 1]; grey is copied to
+    all three channels. It must be in the depth frame: ``shape`` (H, W) is checked."""
+    img = read_image(path)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    elif img.shape[2] not in (3, 4):
+        raise input_error(path, f"colour image has {img.shape[2]} channels (expected 1, 3 or 4)")
+    img = img[..., :3]
+    if shape is not None and img.shape[:2] != tuple(shape):
+        raise input_error(
+            path,
+            f"colour image is {img.shape[1]}x{img.shape[0]}, depth is {shape[1]}x{shape[0]}: it must be "
+            "registered to the depth frame",
+        )
+    if img.dtype == np.uint16:
+        return (img.astype(np.float32) / 65535.0).astype(np.float32)
+    if img.dtype != np.uint8:
+        raise input_error(path, f"colour image must be 8 or 16 bit, got {img.dtype}")
+    return np.ascontiguousarray(img)
+
+
 def read_mask(path: str | Path, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Mask PNG → (H, W) bool (any non-zero value is inside); checks the size against ``shape``."""
     img = read_image(path)
@@ -394,10 +429,19 @@ def write_mask(path: str | Path, mask: np.ndarray) -> None:
         f.write(buf.tobytes())
 
 
-def write_model_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Write a mesh (mm) as binary PLY via trimesh, atomically."""
+def write_model_ply(
+    path: str | Path, vertices: np.ndarray, faces: np.ndarray, colours: np.ndarray | None = None
+) -> None:
+    """Write a mesh (mm) as binary PLY via trimesh, atomically; ``colours`` (V, 3) uint8 sRGB become
+    ``red green blue`` uchar vertex properties, as in the BOP LM / LM-O models (no alpha)."""
     import trimesh
 
-    data = trimesh.Trimesh(vertices, faces, process=False).export(file_type="ply")
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    if colours is not None:
+        c = np.asarray(colours)
+        if c.shape != (len(mesh.vertices), 3) or c.dtype != np.uint8:
+            raise ValueError(f"colours must be ({len(mesh.vertices)}, 3) uint8, got {c.shape} {c.dtype}")
+        mesh.vertex_attributes.update({"red": c[:, 0], "green": c[:, 1], "blue": c[:, 2]})
+    data = mesh.export(file_type="ply")
     with atomic_write(path, "wb") as f:
         f.write(data)

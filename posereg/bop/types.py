@@ -4,8 +4,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from posereg.geometry.colour import SurfaceColour
 
 
 @dataclass
@@ -19,6 +23,7 @@ class ObjectModel:
     symmetries_discrete: list[np.ndarray] = field(default_factory=list)  # each (4, 4), t in mm
     symmetries_continuous: list[dict] = field(default_factory=list)  # {"axis": [3], "offset": [3]}
     path: Path | None = None
+    colour: SurfaceColour | None = None  # the mesh's albedo (vertex colours or a texture), if it has one
 
     @property
     def size(self) -> float:

@@ -83,11 +83,16 @@ class View:
     depth_mm: np.ndarray  # (H, W) mm, 0 = missing
     mask: np.ndarray  # (H, W) bool, the instance's visible pixels
     K: np.ndarray  # (3, 3) camera intrinsics
+    # (H, W, 3) the colour image in the depth frame (uint8 RGB, or floats in [0, 1]), if there is one: the
+    # verification then also matches the model's colours (methods/refine.py); None = depth only
+    rgb: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         depth, mask, K = np.shape(self.depth_mm), np.shape(self.mask), np.shape(self.K)
         if len(depth) != 2 or mask != depth or K != (3, 3):
             raise PoseregError(f"view: depth {depth}, mask {mask} and K {K} do not fit together")
+        if self.rgb is not None and np.shape(self.rgb) != (*depth, 3):
+            raise PoseregError(f"view: the colour image is {np.shape(self.rgb)}, the depth {depth}")
 
 
 @dataclass

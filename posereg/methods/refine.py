@@ -19,11 +19,13 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
-from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceParams, scene_cloud
+from posereg.geometry.colour import colours_at
+from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceParams, model_key, scene_cloud
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.config import VerifyConfig
 from posereg.methods.icp import run_icp
-from posereg.methods.verify import MaskPull, Silhouette, align_batch, distinct, surface_fitness
+from posereg.methods.turns import about, continuous_axes, model_turns
+from posereg.methods.verify import ColourMatch, MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
 
@@ -58,6 +60,8 @@ class Refined(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)  # every stage's correspondences and the ranking
         silhouette = SurfaceParams(n_samples=config.silhouette_samples, voxel_rel=config.silhouette_voxel_rel)
         self.silhouette_surfaces = SurfaceCache(silhouette)  # samples with normals, projected into the view
+        self._sample_colours: dict[tuple, np.ndarray] = {}  # (S, 3) colours of those samples, per model
+        self._model_turns: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per model: turns, axes
         self.name = f"{method.name}+icp" + ("-plane" if no_view_icp == "plane" else "")
 
     @property
@@ -96,11 +100,22 @@ class Refined(RegistrationMethod):
         aligned = align_batch(near, normals, sub, starts, coarse_mm, cfg.coarse_iterations, None, None, cfg)
         sil = None if view is None else Silhouette(view, d, cfg.silhouette_radius_px)
         samples = self._silhouette_samples(model) if sil is not None else None
-        cost = self._cost(fine, sil, samples)
+        colour = self._colour_match(model, view, sil, samples)
+        cost = self._cost(fine, sil, samples, colour)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
+        rank_pts = points[perm[: cfg.rank_points]]
         if len(aligned) > 1:
-            ranking = cost(points[perm[: cfg.rank_points]], aligned)  # (H,)
+            ranking = cost(rank_pts, aligned)  # (H,)
             order = np.argsort(ranking, kind="stable")  # ties: the better start
+            picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
+        if colour is not None and samples is not None:  # the picks' turns that depth cannot tell apart
+            turns, _ = self._turns(model, samples[0])  # (K, 4, 4) model frame
+            turned = (aligned[picks[: cfg.colour_turned]][:, None] @ turns[None]).reshape(
+                -1, 4, 4
+            )  # (n·K, 4, 4)
+            turned = align_batch(near, normals, sub, turned, coarse_mm, cfg.coarse_iterations)
+            aligned = np.concatenate([aligned[picks], turned])  # (keep + n·K, 4, 4)
+            order = np.argsort(cost(rank_pts, aligned), kind="stable")
             picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
         pull, floor = None, None
         if sil is not None and samples is not None:  # the mask at the ranking cost's rate, both as L1 costs
@@ -112,6 +127,8 @@ class Refined(RegistrationMethod):
         )
         # ties keep the better-ranked pick
         T = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
+        if colour is not None:  # depth cannot place a turn about a continuous axis: the print does
+            T = self._sweep_axes(model, T, points, cost)
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
             polish = (cfg.polish_distance_mm,)
             T, _ = run_icp(scene, surface, T, polish, self.no_view_icp, cfg.polish_iterations)
@@ -136,16 +153,58 @@ class Refined(RegistrationMethod):
         cloud = self.silhouette_surfaces.get(model)
         return np.asarray(cloud.points), np.asarray(cloud.normals)
 
+    def _colour_match(
+        self,
+        model: ObjectModel,
+        view: View | None,
+        sil: Silhouette | None,
+        samples: tuple[np.ndarray, np.ndarray] | None,
+    ) -> tuple[ColourMatch, np.ndarray] | None:
+        """The colour term's image and the colours (S, 3) of the model's ``samples``, when the config weighs
+        colour, the view has an image and the model carries colour; else None (depth only)."""
+        cfg = self.config
+        if cfg.colour_weight <= 0 or view is None or view.rgb is None or model.colour is None:
+            return None
+        if sil is None or samples is None:
+            return None
+        key = (*model_key(model), model.colour.digest())
+        if key not in self._sample_colours:
+            self._sample_colours[key] = colours_at(model.vertices, model.faces, model.colour, samples[0])
+        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px)
+        return match, self._sample_colours[key]
+
+    def _turns(self, model: ObjectModel, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The model's turns (K, 4, 4) and continuous axes (C, 6) (:mod:`posereg.methods.turns`), once."""
+        key = model_key(model)
+        if key not in self._model_turns:
+            turns = model_turns(model, samples, self.config.colour_axis_step_deg)
+            self._model_turns[key] = (turns, continuous_axes(model))
+        return self._model_turns[key]
+
+    def _sweep_axes(
+        self, model: ObjectModel, T: np.ndarray, points: np.ndarray, cost: Callable
+    ) -> np.ndarray:
+        """The pose ``T`` turned about each continuous axis of the model by ± each of the config's sweep
+        steps in turn, whichever ranks best (the turns leave the depth fit as it is; the colour moves)."""
+        for row in self._turns(model, self._silhouette_samples(model)[0])[1]:
+            for step in self.config.colour_sweep_deg:
+                cands = np.stack([T, T @ about(row[:3], row[3:], np.radians(step))])
+                cands = np.concatenate([cands, (T @ about(row[:3], row[3:], -np.radians(step)))[None]])
+                T = cands[int(np.argmin(cost(points, cands)))]  # ties: the pose as it was
+        return T
+
     def _cost(
         self,
         fine: SurfaceDistance,
         sil: Silhouette | None,
         samples: tuple[np.ndarray, np.ndarray] | None,
+        colour: tuple[ColourMatch, np.ndarray] | None = None,
     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
         truncated at the config's rank_cap_mm, over that cap, plus silhouette_weight × the silhouette excess
         and free_space_weight × the free-space term of the model's ``samples`` (points, normals) when the
-        view is known. The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
+        view is known, plus colour_weight × (1 − colour correlation) / 2 with ``colour`` (its match and the
+        samples' colours). The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
         cfg = self.config
         tau = cfg.rank_cap_mm
         if sil is None or samples is None:
@@ -156,6 +215,10 @@ class Refined(RegistrationMethod):
             cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses)
             if cfg.free_space_weight:
                 cost = cost + cfg.free_space_weight * sil.free_space(*samples, poses, cfg.free_space_inset_px)
+            if colour is not None:
+                match, colours = colour
+                r = match.correlation(*samples, colours, poses)  # (H,) in [−1, 1]
+                cost = cost + cfg.colour_weight * (1.0 - r) / 2.0
             return cost
 
         return cost

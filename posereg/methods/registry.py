@@ -87,6 +87,7 @@ def make_method(
     seed: int = 0,
     icp_candidates: int | None = None,
     icp_keep: int | None = None,
+    colour: bool = True,
     **opts,
 ) -> RegistrationMethod:
     """A registration method by name (see :data:`METHODS`), optionally verified and refined by ICP.
@@ -98,6 +99,8 @@ def make_method(
     icp_keep: how many coarse fits are refined on every scene point (default ``VerifyConfig.keep``). opts:
     learned-method options (hypotheses, batch_size, threads, precision, refine_passes; ``icp`` takes
     hypotheses too). Under ICP a learned method makes no refinement passes unless asked (they changed no AR).
+    colour: the verification also matches the model's colours where the view has an image and the model
+    colour (``False``: depth only, as without an image).
     """
     from posereg.methods.refine import ICP_MODES, Refined  # Open3D: only once a method is made
 
@@ -133,4 +136,6 @@ def make_method(
     if icp is None:
         return method
     config = VerifyConfig() if icp_keep is None else replace(VerifyConfig(), keep=icp_keep)
+    if not colour:
+        config = replace(config, colour_weight=0.0)
     return Refined(method, no_view_icp=icp, config=config, candidates=icp_candidates)

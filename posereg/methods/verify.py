@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from posereg.geometry.colour import colour_correlation
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
@@ -164,10 +165,7 @@ class Silhouette:
         mask pixels at least ``inset_px`` inside its border count (depth and mask disagree at the edge)."""
         if self.empty:
             return np.zeros(len(poses))
-        if self._inset is None:
-            import cv2
-
-            self._inset = cv2.distanceTransform((self.off == 0).astype(np.uint8), cv2.DIST_L2, 3)  # (h', w')
+        inset = self.inset()
         q, facing, u, v = self._pixels(samples, normals, poses)
         cu, cv = u - self.u0, v - self.v0
         ch, cw = self.off.shape
@@ -175,10 +173,18 @@ class Silhouette:
         cu, cv = np.clip(cu, 0, cw - 1), np.clip(cv, 0, ch - 1)
         h, w = self.depth.shape
         d = self.depth[np.clip(cv + self.v0, 0, h - 1), np.clip(cu + self.u0, 0, w - 1)]  # (H, S)
-        on = facing & inside & (self._inset[cv, cu] > inset_px) & (d > 0) & (q[..., 2] > 0)  # (H, S)
+        on = facing & inside & (inset[cv, cu] > inset_px) & (d > 0) & (q[..., 2] > 0)  # (H, S)
         ahead = np.clip((d - q[..., 2] - self.tau) / self.tau, 0.0, 1.0)  # (H, S)
         n = on.sum(1)
         return np.where(n > 0, (ahead * on).sum(1) / np.maximum(n, 1), 0.0)
+
+    def inset(self) -> np.ndarray:
+        """(h', w') px from each crop pixel on the mask to the mask's border (0 off the mask), once."""
+        if self._inset is None:
+            import cv2
+
+            self._inset = cv2.distanceTransform((self.off == 0).astype(np.uint8), cv2.DIST_L2, 3)
+        return self._inset
 
     def nearest_mask_pixel(self, cu: np.ndarray, cv: np.ndarray) -> np.ndarray:
         """Crop pixels (...) → the image coordinates (..., 2) [u, v] of the mask pixel nearest each."""
@@ -276,3 +282,36 @@ class MaskPull:
         np.add.at(JtJ, h, np.einsum("qak,qal->qkl", J * wq[..., None], J))
         np.add.at(Jtr, h, np.einsum("qak,qa->qk", J * wq[..., None], r))
         return JtJ, Jtr
+
+
+class ColourMatch:
+    """How well a pose's visible model colours match the colour image inside the instance mask.
+
+    Depth cannot tell a box from its 180° flip or a can from a turn about its axis; their prints can. Each
+    visible camera-facing sample that lands on the mask at least ``inset_px`` inside its border (colour and
+    depth edges disagree by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few
+    pixels off still matches its print), by :func:`~posereg.geometry.colour.colour_correlation`: gain and
+    offset per channel cancel, so a model's albedo matches the camera's exposure and white balance.
+    """
+
+    def __init__(self, silhouette: Silhouette, rgb: np.ndarray, blur_px: float, inset_px: float):
+        import cv2
+
+        self.silhouette = silhouette
+        img = np.asarray(rgb)[..., :3]
+        img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)  # (H, W, 3)
+        self.image = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
+        self.inset_px = float(inset_px)
+
+    def correlation(
+        self, samples: np.ndarray, normals: np.ndarray, colours: np.ndarray, poses: np.ndarray
+    ) -> np.ndarray:
+        """Per pose (H, 4, 4): the colour correlation in [−1, 1] of the samples (S, 3) with unit normals
+        (S, 3) and colours (S, 3) in [0, 1] (model frame) that land well inside the mask; 0 with too few."""
+        sil = self.silhouette
+        if sil.empty:
+            return np.zeros(len(poses))
+        _, seen, off, (cu, cv) = sil.project(samples, normals, poses)  # (H, S) …
+        on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
+        image = self.image[cv + sil.v0, cu + sil.u0]  # (H, S, 3): on the mask, the crop pixel is exact
+        return colour_correlation(colours, image, on.astype(np.float64))

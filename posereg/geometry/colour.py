@@ -1,0 +1,155 @@
+"""Colour on a model's surface and its match with an image (issue: colour where depth cannot tell).
+
+A model's albedo comes as per-vertex colours (BOP LM, LM-O, TUD-L), per-face colours, or a texture image
+with UVs (BOP YCB-V, HOPE, OBJ + MTL). :class:`SurfaceColour` holds either as colours per face corner or UVs
+per face corner plus the image, and gives the colour at any surface point from its triangle and barycentric
+coordinates (Open3D ``RaycastingScene`` finds both for points near the surface). Colours are floats in
+[0, 1], RGB.
+
+:func:`colour_correlation` compares model colours with image colours the way a camera changes them: a gain
+and an offset per channel (exposure, white balance, albedo vs. lit colour) leave a per-channel Pearson
+correlation unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from posereg._open3d import o3d
+
+# a channel whose model colours vary less than this (std, in [0, 1] units) carries no evidence: its
+# correlation is shrunk towards 0 rather than amplified from noise
+COLOUR_STD_FLOOR = 0.03
+MIN_COLOUR_POINTS = 20  # fewer visible points on the mask: no colour evidence (correlation 0)
+
+
+@dataclass(frozen=True)
+class SurfaceColour:
+    """The albedo of a mesh: ``corners`` (F, 3, 3) colours of each face's corners, or ``uv`` (F, 3, 2)
+    texture coordinates of each face's corners with ``image`` (h, w, 3); floats in [0, 1]."""
+
+    corners: np.ndarray | None = None  # (F, 3, 3) RGB per face corner
+    uv: np.ndarray | None = None  # (F, 3, 2) per face corner, v up (OpenGL / trimesh convention)
+    image: np.ndarray | None = None  # (h, w, 3) RGB texture, row 0 at the top
+
+    def __post_init__(self) -> None:
+        if (self.corners is None) == (self.uv is None or self.image is None):
+            raise ValueError("a SurfaceColour holds corner colours or (uv, image), one of the two")
+
+    def at(self, face: np.ndarray, bary: np.ndarray) -> np.ndarray:
+        """Colours (P, 3) at points given by their face index (P,) and barycentric weights (P, 3)."""
+        face = np.asarray(face, np.int64)
+        w = np.asarray(bary, np.float64)[..., None]  # (P, 3, 1)
+        if self.corners is not None:
+            return (self.corners[face] * w).sum(1)  # (P, 3)
+        assert self.uv is not None and self.image is not None
+        uv = (self.uv[face] * w).sum(1) % 1.0  # (P, 2) wrapped, as a repeating texture
+        h, w_px = self.image.shape[:2]
+        col = np.clip(np.rint(uv[:, 0] * (w_px - 1)), 0, w_px - 1).astype(np.int64)
+        row = np.clip(np.rint((1.0 - uv[:, 1]) * (h - 1)), 0, h - 1).astype(np.int64)
+        return self.image[row, col].astype(np.float64)
+
+    def digest(self) -> str:
+        """A short content hash (cache keys of anything derived from the colours)."""
+        import hashlib
+
+        h = hashlib.sha256()
+        for a in (self.corners, self.uv, self.image):
+            if a is not None:
+                h.update(np.ascontiguousarray(a, np.float32).tobytes())
+        return h.hexdigest()[:16]
+
+
+def _rgb01(colours: np.ndarray) -> np.ndarray:
+    """uint8 (or float) colours (..., ≥3) → float RGB (..., 3) in [0, 1]."""
+    c = np.asarray(colours)
+    c = c[..., :3].astype(np.float64)
+    return c / 255.0 if np.asarray(colours).dtype == np.uint8 or c.max(initial=0.0) > 1.0 else c
+
+
+def from_trimesh(mesh) -> SurfaceColour | None:
+    """The colour a ``trimesh.Trimesh`` carries (vertex or face colours, or a texture with UVs), or None.
+
+    A mesh whose colours are all one value (trimesh's default grey, a flat export) has no colour to match.
+    """
+    import trimesh
+
+    visual = mesh.visual
+    faces = np.asarray(mesh.faces, np.int64)  # (F, 3)
+    if isinstance(visual, trimesh.visual.texture.TextureVisuals):
+        image = _texture_image(visual.material)
+        uv = getattr(visual, "uv", None)
+        if image is not None and uv is not None and len(uv) == len(mesh.vertices):
+            return SurfaceColour(uv=np.asarray(uv, np.float64)[faces], image=image)
+        return None  # one colour for the whole mesh (a material's main colour): nothing to match
+    kind = getattr(visual, "kind", None)
+    if kind == "vertex":
+        vc = _rgb01(visual.vertex_colors)  # (V, 3)
+        if np.ptp(vc, axis=0).max() <= 0.0:
+            return None
+        return SurfaceColour(corners=vc[faces])
+    if kind == "face":
+        fc = _rgb01(visual.face_colors)  # (F, 3)
+        if np.ptp(fc, axis=0).max() <= 0.0:
+            return None
+        return SurfaceColour(corners=np.repeat(fc[:, None], 3, axis=1))
+    return None
+
+
+def _texture_image(material) -> np.ndarray | None:
+    """A trimesh material's texture as (h, w, 3) floats in [0, 1] (simple or PBR material), or None."""
+    img = getattr(material, "image", None)
+    if img is None:
+        img = getattr(material, "baseColorTexture", None)
+    if img is None:
+        return None
+    arr = np.asarray(img.convert("RGB") if hasattr(img, "convert") else img)
+    if arr.ndim != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
+        return None
+    return _rgb01(arr).astype(np.float32)
+
+
+def colours_at(
+    vertices: np.ndarray, faces: np.ndarray, colour: SurfaceColour, points: np.ndarray
+) -> np.ndarray:
+    """The model's colour (P, 3) at the surface point nearest each of ``points`` (P, 3) (model frame, mm),
+    found with Open3D's RaycastingScene (triangle and barycentric coordinates of the closest point)."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(
+        o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+    )
+    ans = scene.compute_closest_points(o3d.core.Tensor(np.asarray(points, np.float32)))
+    face = ans["primitive_ids"].numpy().astype(np.int64)  # (P,)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)  # (P, 2): weights of corners 1 and 2
+    bary = np.stack([1.0 - uv[:, 0] - uv[:, 1], uv[:, 0], uv[:, 1]], axis=1)  # (P, 3)
+    return colour.at(face, bary)
+
+
+def colour_correlation(model: np.ndarray, image: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """Per pose, the mean over R, G, B of the weighted Pearson correlation between model colours and the
+    image colours they land on. model (S, 3), image (H, S, 3), weights (H, S) ≥ 0 (0: not counted) → (H,)
+    in [−1, 1]; 0 where fewer than MIN_COLOUR_POINTS count.
+
+    A gain and offset per channel cancel, so the model's albedo may be darker and of another white balance
+    than the camera's image. A channel the model barely varies in is shrunk towards 0 (its std floored at
+    COLOUR_STD_FLOOR): a one-colour object gives no evidence either way.
+
+    >>> m = np.random.default_rng(0).random((50, 3))
+    >>> float(colour_correlation(m, (0.5 * m + 0.1)[None], np.ones((1, 50)))[0]) > 0.99
+    True
+    """
+    w = np.asarray(weights, np.float64)  # (H, S)
+    n = w.sum(1)  # (H,)
+    ns = np.maximum(n, 1e-12)[:, None]  # (H, 1)
+    mu_m = w @ model / ns  # (H, 3)
+    mu_i = np.einsum("hs,hsc->hc", w, image) / ns  # (H, 3)
+    dm = model[None] - mu_m[:, None]  # (H, S, 3)
+    di = image - mu_i[:, None]  # (H, S, 3)
+    cov = np.einsum("hs,hsc->hc", w, dm * di) / ns  # (H, 3)
+    var_m = np.einsum("hs,hsc->hc", w, dm * dm) / ns
+    var_i = np.einsum("hs,hsc->hc", w, di * di) / ns
+    std_m = np.sqrt(var_m)
+    r = cov / (np.maximum(std_m, COLOUR_STD_FLOOR) * np.sqrt(var_i) + 1e-12)  # (H, 3)
+    return np.where(n >= MIN_COLOUR_POINTS, np.clip(r, -1.0, 1.0).mean(1), 0.0)

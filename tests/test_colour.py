@@ -1,0 +1,198 @@
+"""Colour where depth cannot tell: coloured models in, the colour correlation, and the +icp colour term."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import trimesh
+
+from posereg._open3d import o3d
+from posereg.bop import io
+from posereg.bop.types import ObjectModel
+from posereg.geometry.colour import SurfaceColour, colour_correlation, colours_at, from_trimesh
+from posereg.geometry.transforms import axis_angle, rotation_error_deg
+from posereg.methods.base import View
+from posereg.methods.registry import make_method
+
+K = np.array([[572.4, 0.0, 320.0], [0.0, 573.6, 240.0], [0.0, 0.0, 1.0]])
+W, H = 640, 480
+
+
+def _box(size=(120.0, 80.0, 40.0)) -> trimesh.Trimesh:
+    return trimesh.creation.box(size).subdivide_to_size(8.0)
+
+
+def _painted(mesh: trimesh.Trimesh, colour_of) -> ObjectModel:
+    """An ObjectModel of ``mesh`` whose vertex colours are ``colour_of(vertices) → (V, 3)`` in [0, 1]."""
+    V, F = np.asarray(mesh.vertices, np.float64), np.asarray(mesh.faces, np.int64)
+    colour = SurfaceColour(corners=colour_of(V)[F])
+    d = float(np.linalg.norm(V.max(0) - V.min(0)))
+    return ObjectModel(obj_id=1, vertices=V, faces=F, diameter=d, colour=colour)
+
+
+def _render(model: ObjectModel, T: np.ndarray, gain=(0.8, 0.9, 1.1), offset=0.05):
+    """Depth (H, W) mm, mask and an RGB image (H, W, 3) uint8 of the model at pose T, the image's colours the
+    model's under a per-channel gain and offset (the camera's exposure and white balance)."""
+    V = model.vertices @ T[:3, :3].T + T[:3, 3]
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(V.astype(np.float32)), o3d.core.Tensor(model.faces.astype(np.uint32)))
+    u, v = np.meshgrid(np.arange(W), np.arange(H))
+    dirs = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    rays = np.concatenate([np.zeros_like(dirs), dirs], -1).astype(np.float32)
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    t_hit = ans["t_hit"].numpy()
+    hit = np.isfinite(t_hit)
+    depth = np.where(hit, t_hit, 0.0).astype(np.float32)
+    face = np.where(hit, ans["primitive_ids"].numpy(), 0).astype(np.int64)
+    uv = ans["primitive_uvs"].numpy().astype(np.float64)
+    bary = np.stack([1 - uv[..., 0] - uv[..., 1], uv[..., 0], uv[..., 1]], -1)
+    assert model.colour is not None
+    col = model.colour.at(face.ravel(), bary.reshape(-1, 3)).reshape(H, W, 3)
+    rgb = np.clip(col * np.asarray(gain) + offset, 0, 1)
+    rgb[~hit] = 0.3
+    return depth, hit, (rgb * 255).astype(np.uint8)
+
+
+def _pose(R: np.ndarray, z: float = 600.0) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = [10.0, -5.0, z]
+    return T
+
+
+def _register(model: ObjectModel, depth, mask, rgb, init: np.ndarray, colour: bool) -> np.ndarray:
+    from posereg.geometry.clouds import target_cloud
+
+    target = target_cloud(depth, mask, K, model.size, np.random.default_rng(0))
+    method = make_method("icp+icp", colour=colour)
+    res = method.register(model, target, init, View(depth, mask, K, rgb))
+    return res.transformation
+
+
+def test_correlation_ignores_gain_and_offset_per_channel():
+    rng = np.random.default_rng(0)
+    model = rng.random((200, 3))
+    image = model * [0.5, 1.2, 0.8] + [0.1, -0.05, 0.2]
+    w = np.ones((2, 200))
+    r = colour_correlation(model, np.stack([image, rng.random((200, 3))]), w)
+    assert r[0] == pytest.approx(1.0, abs=1e-9)
+    assert abs(r[1]) < 0.2  # unrelated colours
+    assert (
+        colour_correlation(model, image[None], np.zeros((1, 200)))[0] == 0.0
+    )  # no point counts: no evidence
+
+
+def test_one_colour_model_gives_no_evidence():
+    rng = np.random.default_rng(1)
+    flat = np.full((300, 3), 0.6) + rng.normal(0, 0.002, (300, 3))  # a one-colour object, scan noise
+    image = rng.random((1, 300, 3))
+    assert abs(colour_correlation(flat, image, np.ones((1, 300)))[0]) < 0.1
+
+
+def test_vertex_coloured_ply_round_trip(tmp_path):
+    mesh = _box()
+    V = np.asarray(mesh.vertices)
+    rgb = np.where(V[:, :1] > 0, [200, 30, 30], [20, 40, 220]).astype(np.uint8)
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.c_[rgb, np.full(len(V), 255)])
+    path = tmp_path / "obj_000001.ply"
+    path.write_bytes(mesh.export(file_type="ply"))
+    model = io.read_model(path, 1)
+    assert model.colour is not None
+    pts = np.array([[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0]])  # the +x and −x faces' centres
+    col = colours_at(model.vertices, model.faces, model.colour, pts)
+    np.testing.assert_allclose(
+        col, [[200 / 255, 30 / 255, 30 / 255], [20 / 255, 40 / 255, 220 / 255]], atol=1e-6
+    )
+
+
+def test_textured_obj_with_mtl(tmp_path):
+    from PIL import Image
+
+    mesh = trimesh.creation.box((100.0, 100.0, 100.0))
+    # each vertex's u from its x: the texture's left half is red, its right half blue
+    uv = np.c_[(mesh.vertices[:, 0] > 0) * 0.5 + 0.25, np.full(len(mesh.vertices), 0.5)]
+    tex = np.zeros((8, 8, 3), np.uint8)
+    tex[:, :4] = [255, 0, 0]
+    tex[:, 4:] = [0, 0, 255]
+    mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(tex))
+    mesh.export(tmp_path / "cube.obj")
+    model = io.read_model(tmp_path / "cube.obj", 1)
+    assert model.colour is not None and model.colour.image is not None
+    col = colours_at(
+        model.vertices, model.faces, model.colour, np.array([[-50.0, 0.0, 0.0], [50.0, 0.0, 0.0]])
+    )
+    np.testing.assert_allclose(col, [[1, 0, 0], [0, 0, 1]], atol=1e-6)
+
+
+def test_uncoloured_mesh_has_no_colour(tmp_path):
+    path = tmp_path / "obj_000001.ply"
+    io.write_model_ply(path, np.asarray(_box().vertices), np.asarray(_box().faces))
+    assert io.read_model(path, 1).colour is None
+    assert from_trimesh(trimesh.creation.box()) is None
+
+
+def _halves(V: np.ndarray) -> np.ndarray:
+    """A print only colour tells from its 180° turns: a red +x half with a green stripe, a blue −x half."""
+    col = np.where(V[:, :1] > 0, [0.8, 0.15, 0.1], [0.1, 0.2, 0.8])
+    col[(V[:, 1] > 15) & (V[:, 0] > 0)] = [0.1, 0.8, 0.2]
+    return col
+
+
+@pytest.mark.parametrize("colour", [True, False])
+def test_colour_picks_the_box_flip_depth_cannot(colour):
+    """A box started at its 180° turn about z fits the depth exactly; only the colour term turns it back
+    (break it: with colour off the pose stays turned, so both directions are asserted)."""
+    model = _painted(_box(), _halves)
+    R = axis_angle(np.array([1.0, 0.3, 0.2]), 0.6)
+    T = _pose(R)
+    depth, mask, rgb = _render(model, T)
+    flip = np.eye(4)
+    flip[:3, :3] = axis_angle(np.array([0.0, 0.0, 1.0]), np.pi)
+    est = _register(model, depth, mask, rgb, T @ flip, colour)
+    err = rotation_error_deg(est[:3, :3], T[:3, :3])
+    if colour:
+        assert err < 2.0 and np.linalg.norm(est[:3, 3] - T[:3, 3]) < 3.0
+    else:
+        assert err > 170.0
+
+
+def test_colour_turns_a_can_about_its_axis():
+    """A cylinder's turn about its axis leaves depth unchanged; the print's stripes set it to within a few
+    degrees (the 30° turns, then the ± sweep)."""
+    can = trimesh.creation.cylinder(radius=40.0, height=120.0, sections=96).subdivide_to_size(6.0)
+
+    def stripes(V: np.ndarray) -> np.ndarray:
+        a = np.arctan2(V[:, 1], V[:, 0])
+        return np.c_[0.5 + 0.4 * np.sin(a), 0.5 + 0.4 * np.cos(2 * a), 0.3 + 0.3 * (a > 1.0)]
+
+    model = _painted(can, stripes)
+    T = _pose(axis_angle(np.array([1.0, 0.0, 0.0]), 1.2), z=550.0)
+    depth, mask, rgb = _render(model, T)
+    turn = np.eye(4)
+    turn[:3, :3] = axis_angle(np.array([0.0, 0.0, 1.0]), np.radians(70.0))
+    est = _register(model, depth, mask, rgb, T @ turn, True)
+    assert rotation_error_deg(est[:3, :3], T[:3, :3]) < 4.0
+    depth_only = _register(model, depth, mask, rgb, T @ turn, False)
+    assert rotation_error_deg(depth_only[:3, :3], T[:3, :3]) > 40.0
+
+
+def test_no_model_colour_leaves_the_depth_path_as_it_was():
+    """A model without colour: the image changes nothing, to the bit."""
+    coloured = _painted(_box(), _halves)
+    plain = replace(coloured, colour=None)
+    T = _pose(axis_angle(np.array([0.2, 1.0, 0.1]), 0.7))
+    depth, mask, rgb = _render(coloured, T)
+    init = T.copy()
+    init[:3, 3] += [8.0, -6.0, 5.0]
+    with_rgb = _register(plain, depth, mask, rgb, init, True)
+    without = _register(plain, depth, mask, None, init, True)
+    np.testing.assert_array_equal(with_rgb, without)
+
+
+def test_view_refuses_a_colour_image_of_another_size():
+    from posereg.errors import PoseregError
+
+    with pytest.raises(PoseregError, match="colour image"):
+        View(np.ones((4, 5)), np.ones((4, 5), bool), np.eye(3), np.zeros((4, 6, 3), np.uint8))
