@@ -101,8 +101,32 @@ def test_perturbed_estimates_score_less(lmo):
         e.R = axis_angle(rng.normal(size=3), np.radians(8)) @ e.R
         e.t = e.t + rng.normal(size=3) * 5
     s = evaluate(ests, ds, "test")
-    assert 0.2 < s.overall["ar"] < 0.95
     assert s.overall["rot_5"] == 0.0 and s.overall["rot_10"] == 1.0
+    # MSSD and MSPD as the independent reference of test_metrics_golden.py computes them from the formulas
+    from test_metrics_golden import read_ply, ref_errors, ref_scores
+
+    info = ds.models_info
+    K = ds.scene_camera("test", 2)[3].K
+    errs = []
+    for e, g in zip(ests, gts, strict=True):
+        V, _ = read_ply(LMO / "models_eval" / f"obj_{g.obj_id:06d}.ply")
+        ref = ref_errors({"R": e.R, "t": e.t}, {"R": g.R, "t": g.t}, V, _plain(info[g.obj_id]), K)
+        ours = next(r for r in s.records if r.obj_id == g.obj_id).errors
+        assert ours["mssd"] == pytest.approx(ref["mssd"], rel=1e-6) and ours["mspd"] == pytest.approx(
+            ref["mspd"]
+        )
+        errs.append({**ref, "vsd": ours["vsd"], "obj_id": g.obj_id})
+    want = ref_scores(errs, {o: v["diameter"] for o, v in info.items()}, 640)
+    for k in ("mssd", "mspd", "rot_5", "trans_2cm", "add_0.1d"):
+        assert s.overall[k] == pytest.approx(want[k], abs=1e-12), k
+    assert 0.0 < s.overall["mssd"] < 1.0 and 0.0 < s.overall["mspd"] < 1.0  # the perturbation is felt
+    assert s.overall["ar"] == pytest.approx((s.overall["vsd"] + want["mssd"] + want["mspd"]) / 3)
+
+
+def _plain(info: dict) -> dict:
+    """A models_info entry as the golden reference reads it (discrete symmetries as flat 4×4 lists)."""
+    syms = [np.asarray(S).ravel().tolist() for S in info.get("symmetries_discrete", [])]
+    return {"symmetries_discrete": syms} if syms else {}
 
 
 @needs_lmo

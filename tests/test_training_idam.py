@@ -12,6 +12,7 @@ import torch
 from helpers_pairs import make_cache, make_mesh
 
 from posereg.bop.types import ObjectModel
+from posereg.cli import main
 from posereg.data.pairs import PairDataset
 from posereg.models.build import build_model
 from posereg.training import idam as idam_training
@@ -111,21 +112,9 @@ def test_learned_method_registers_with_an_idam_checkpoint(cache, tmp_path):
     np.testing.assert_allclose(moved.t, res.t + d, atol=0.5)
 
 
-def _cli_main():
-    """posereg.cli.main, or a skip while another engineer's subcommand module does not exist yet."""
-    try:
-        from posereg.cli import main
-    except ModuleNotFoundError as e:
-        if e.name and e.name.startswith("posereg.cli."):
-            pytest.skip(f"CLI not assembled yet ({e.name} missing)")
-        raise
-    return main
-
-
 def test_cli_trains_idam_and_refuses_the_svd_loss(cache, tmp_path, capsys):
     from posereg.data.cache import save_cache
 
-    main = _cli_main()
     save_cache(tmp_path / "cache", cache)
     base = ["train", "--data", str(tmp_path / "cache"), "--preset", "tiny", "--iterations", "3"]
     base += ["--device", "cpu"]

@@ -56,4 +56,17 @@ def test_training_continues_from_the_shipped_weights(tmp_path):
     torch.set_num_threads(1)
     cfg = dataclasses.replace(make_config("long", iterations=2), val_every=2, val_size=2, log_every=1)
     train(OnlineData([], RenderSpec(n_procedural=4)), cfg, tmp_path, device="cpu", init=SHIPPED)
-    assert read_checkpoint(tmp_path / "last.pt")["init"]["checkpoint"] == str(SHIPPED)
+    last = read_checkpoint(tmp_path / "last.pt")
+    assert last["init"]["checkpoint"] == str(SHIPPED)
+    # the shipped weights were loaded: 2 Adam steps move a weight by ≤ ~2 × lr, a fresh net is far away
+    shipped = read_checkpoint(SHIPPED)["model_state"]
+    from posereg.models.build import build_model
+
+    fresh = build_model(make_config("long").model).state_dict()
+    for name, w in shipped.items():
+        if w.is_floating_point() and w.numel() > 1 and "running" not in name:
+            assert (last["model_state"][name] - w).abs().max() <= 3 * cfg.lr, name
+    moved = [
+        (fresh[n] - w).abs().max() for n, w in shipped.items() if w.is_floating_point() and w.numel() > 16
+    ]
+    assert max(moved) > 100 * cfg.lr  # so the bound above tells the shipped weights from a fresh init
