@@ -6,7 +6,8 @@ Both run through :func:`posereg.pipeline.export_dataset` on the same targets and
 timed as ``bop-export`` reports it; a first pass builds the per-object caches and is not reported; wall ms
 per instance checks the stage sums. Without ``--checkpoint``: the paper-size DCP-MN with random weights
 (timing only). ``--rounds N``: N timed passes of each, alternating (A B, B A, ...), so a slow spell of a
-shared machine falls on both alike; medians over passes, the ratio the median of per-round ratios.
+shared machine falls on both alike; medians over passes, and each round's wall ms per instance (the
+speed targets' figure: every stage, whatever a method times itself).
 ``--max-images N``: N evenly spaced images of the split (all their instances with ``--all``).
 """
 
@@ -79,24 +80,23 @@ def spaced_targets(ds: BopDataset, split: str, all_instances: bool, n_images: in
     return path
 
 
-def timed_rounds(run: dict, rounds: int) -> tuple[dict[str, dict], float]:
+def timed_rounds(run: dict, rounds: int) -> tuple[dict[str, dict], dict[str, list[float]]]:
     """``run``: {name: callable → stage dict} for two methods. A cache-building pass of each, then ``rounds``
     alternating timed passes (1: one pass of each, in order). Returns each method's medians over its passes
-    and the median per-round ratio first / second of the median totals."""
+    and its wall ms per instance in each round (what the speed targets judge: every stage, the whole
+    ``register_batch`` included, whatever the method times itself)."""
     names = list(run)
     for name in names:
         run[name]()  # per-object caches: model surfaces, FPFH, source clouds
     passes: dict[str, list[dict]] = {n: [] for n in names}
-    ratios = []
     for r in range(rounds):
         for name in names if r % 2 == 0 else names[::-1]:
             passes[name].append(run[name]())
-        ratios.append(passes[names[0]][-1]["total"] / passes[names[1]][-1]["total"])
     rows = {
         n: {k: float(np.median([p[k] for p in ps if k in p])) for k in {k for p in ps for k in p}}
         for n, ps in passes.items()
     }
-    return rows, float(np.median(ratios))
+    return rows, {n: [p["wall/inst"] for p in ps] for n, ps in passes.items()}
 
 
 def main() -> None:
@@ -139,7 +139,7 @@ def main() -> None:
             )
             for name, m in methods.items()
         }
-        rows, ratio = timed_rounds(run, max(1, args.rounds))
+        rows, walls = timed_rounds(run, max(1, args.rounds))
 
     stages = sorted({k for r in rows.values() for k in r if k not in ("n", "total", "wall/inst")})
     learned = "paper-size DCP-MN, random weights" if args.checkpoint is None else str(ckpt)
@@ -156,10 +156,10 @@ def main() -> None:
         cells = [f"{r[s]:.1f}" if s in r else "–" for s in stages]
         print(f"| {name} | " + " | ".join(cells) + f" | {r['total']:.1f} | {r['wall/inst']:.1f} |")
     a, b = rows["ransac+icp"], rows["dcp-mn+icp"]
-    per_round = f" (median of the rounds' ratios {ratio:.2f}×)" if args.rounds > 1 else ""
+    ratios = [x / y for x, y in zip(walls["dcp-mn+icp"], walls["ransac+icp"], strict=True)]
     print(
-        f"ratio ransac+icp / dcp-mn+icp: median total {a['total'] / b['total']:.2f}×{per_round}, "
-        f"wall {a['wall/inst'] / b['wall/inst']:.2f}×"
+        f"ratio dcp-mn+icp / ransac+icp, wall per instance: {b['wall/inst'] / a['wall/inst']:.2f}× (each "
+        f"round: {', '.join(f'{r:.2f}' for r in ratios)}); median total {b['total'] / a['total']:.2f}×"
     )
     print(f"median total ms: ransac+icp {a['total']:.1f}, dcp-mn+icp {b['total']:.1f}")
     if args.json:  # what bench/run.py's targets read
@@ -172,7 +172,8 @@ def main() -> None:
             "rounds": args.rounds,
             "methods": rows,
             "median_total_ms": {"ransac+icp": a["total"], "dcp-mn+icp": b["total"]},
-            "ratio_of_rounds": ratio,
+            "wall_ms_per_round": walls,  # what bench/targets.py judges
+            "wall_ratio_of_rounds": ratios,
         }
         args.json.write_text(json.dumps(figures, indent=1) + "\n")
 

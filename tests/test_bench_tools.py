@@ -1,39 +1,11 @@
-"""The benchmark's own tools: the timing targets read bench_speed.py's JSON, and bench/house.py's figures."""
+"""The benchmark's own tools: bench/house.py's figures, the AR curve's snapshots, the twins (the targets:
+test_bench_targets.py)."""
 
 from __future__ import annotations
 
 import json
 
 from bench import house
-from bench.sections import CPU_SPEED_TITLE, SHIPPED_SPEED_TITLE, SPEED_TITLE
-from bench.targets import targets_met
-
-
-def _speed(ours: float, theirs: float) -> dict:
-    return {"median_total_ms": {"dcp-mn+icp": ours, "ransac+icp": theirs}}
-
-
-def test_the_timing_targets_read_the_speed_figures():
-    speed = {
-        SHIPPED_SPEED_TITLE: _speed(90.0, 90.0),
-        CPU_SPEED_TITLE: _speed(80.0, 100.0),
-        f"{SPEED_TITLE} — LM-O (same run, same instances)": _speed(300.0, 200.0),
-    }
-    lines = targets_met({}, [], {"dcp-mn+icp": 120.0, "ransac+icp": 100.0}, speed)
-    assert lines == [
-        "- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) 80 ms vs RANSAC+ICP 100 ms "
-        "(ratio 0.80, medians of alternating rounds; in the YCB-V table, one pass each: 120 vs 100 ms "
-        "(ratio 1.20)) → met",
-        "- per-instance time on YCB-V, the shipped DCP-MN+ICP (24 hypotheses) 90 ms vs RANSAC+ICP 90 ms "
-        "(ratio 1.00, alternating rounds) → met",
-        "- per-instance time, paper-size DCP-MN+ICP (1 hypothesis) vs RANSAC+ICP, LM-O: 300 vs 200 ms "
-        "(median total) → NOT met",
-    ]
-    # without the alternating rounds' figures (the script failed): the table's one pass
-    assert targets_met({}, [], {"dcp-mn+icp": 120.0, "ransac+icp": 100.0}, {}) == [
-        "- per-instance time on YCB-V, DCP-MN+ICP (`cpu` preset, 24 hypotheses) vs RANSAC+ICP: "
-        "120 vs 100 ms (ratio 1.20) → NOT met"
-    ]
 
 
 def test_house_counts_docstrings_long_files_and_import_cycles(tmp_path):
