@@ -4,22 +4,24 @@
 
 RUN_DIR/snapshots/*.pt (``train --snapshot-every N``) and best.pt run as the bench's network-alone row (24
 hypotheses, the refinement passes, no ICP) on the test sets of ``--work`` (eval mode; its synthetic sets are
-made there once) → a PNG, one panel per set, and OUT.md beside it. Scores are cached in OUT.json by checkpoint
-and step, so a rerun scores only new snapshots. Hours: ``bench/plot_training.py``'s count from metrics.jsonl
-(training time at the logged throughput, which a loaded machine lowers).
+made there once) → a PNG, one panel per set, and OUT.md beside it. Scores are cached in OUT.json by the
+checkpoint's content and step, the set and the code's version, so a rerun scores only new snapshots.
+Hours: ``bench/plot_training.py``'s count from metrics.jsonl (training time at the logged throughput, which
+a loaded machine lowers).
 """
 
 from __future__ import annotations
 
 import argparse
 import functools
+import hashlib
 import json
 import sys
 from pathlib import Path
 
 import torch
 
-from bench.inputs import make_synth, test_sets
+from bench.inputs import TestSet, code_version, make_synth, test_sets
 from bench.methods import run_method
 from bench.modes import MODES
 from bench.plot_training import hours_at, rows
@@ -44,12 +46,32 @@ def checkpoints(run: Path) -> list[Path]:
     return snaps + ([best] if best.is_file() else [])
 
 
+@functools.cache
+def file_sha256(path: Path) -> str:
+    """The file's content hash (a checkpoint rewritten in place under the same name and step differs)."""
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def cache_key(ckpt: Path, ts: TestSet, code: str) -> str:
+    """What an AR depends on: the checkpoint's content and step, the set (its data and images) and the code
+    that runs and scores it."""
+    images = None if ts.images is None else len(ts.images)
+    where = [ts.name, str(ts.dataset.root), ts.split, images, _inputs_manifest(ts)]
+    return json.dumps([file_sha256(ckpt), step_of(ckpt), *where, code])
+
+
+def _inputs_manifest(ts: TestSet) -> dict | None:
+    """The bench's manifest of a generated set (bench/inputs.py), None for a real one."""
+    record = ts.dataset.root.with_name(f"{ts.dataset.root.name}.inputs.json")
+    return json.loads(record.read_text()) if record.is_file() else None
+
+
 def score(ckpt: Path, sets: list, work: Path, cache: dict, cache_path: Path) -> dict[str, float]:
-    """AR of ``ckpt`` alone on each set, from ``cache`` when it holds (path, step, set)."""
-    step = step_of(ckpt)
+    """AR of ``ckpt`` alone on each set, from ``cache`` when it holds :func:`cache_key`."""
+    code = code_version("")  # the whole package: methods, pipeline, metrics
     out = {}
     for ts in sets:
-        key = f"{ckpt}|{step}|{ts.name}"
+        key = cache_key(ckpt, ts, code)
         if key not in cache:
             tag = f"{ckpt.parent.parent.name}-{ckpt.stem}" if ckpt.parent.name == "snapshots" else ckpt.stem
             row = run_method("net", ts, {"net": ckpt}, work / "ar-curve" / ckpt.parent.name / tag, 0)

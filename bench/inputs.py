@@ -1,17 +1,65 @@
-"""The benchmark's inputs: the synthetic training set and its cache, the cluttered split, the test sets."""
+"""The benchmark's inputs: the synthetic training set and its cache, the cluttered split, the test sets.
+
+Each built input has a manifest beside it (``NAME.inputs.json``: the seed, the mode's sizes and the version of
+the code that makes it); an input built for another manifest, or by a bench that wrote none, is removed and
+built again, so a rerun never reuses a dataset of another seed, mode or generator.
+"""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from bench.modes import LMO, YCBV, Mode, log
+from bench.modes import LMO, ROOT, YCBV, Mode, log
 from posereg.bop import BopDataset
 from posereg.bop.io import read_models_info, write_json
 
 # --- data ----------------------------------------------------------------------------------------
+
+
+def code_version(*parts: str) -> str:
+    """A hash of the Python sources of ``posereg/PART`` (a subpackage or a file) for each part."""
+    h = hashlib.sha256()
+    for part in parts:
+        path = ROOT / "posereg" / part
+        for f in sorted(path.rglob("*.py")) if path.is_dir() else [path]:
+            h.update(f.relative_to(ROOT).as_posix().encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:16]
+
+
+def reuse(out: Path, done: Path, manifest: dict) -> bool:
+    """True when ``out`` was built for ``manifest`` and is finished (``done`` exists). Otherwise ``out`` is
+    removed when it was built for another manifest (or one not recorded), ``manifest`` is recorded, and the
+    caller builds (an unfinished build for the same manifest is left to resume)."""
+    record = out.with_name(f"{out.name}.inputs.json")
+    try:
+        have = json.loads(record.read_text())
+    except (OSError, ValueError):
+        have = None
+    if have == manifest:
+        return done.exists()
+    if out.is_dir() and not out.is_symlink():
+        shutil.rmtree(out)
+    elif out.exists() or out.is_symlink():
+        out.unlink()
+    else:
+        have = "absent"
+    if have != "absent":
+        log(f"  {out.name} was built for {have or 'an unrecorded run'}: building it again for {manifest}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    write_json(record, manifest)
+    return False
+
+
+def _manifest(seed: int, code: tuple[str, ...], **sizes) -> dict:
+    return {"seed": seed, **sizes, "code": code_version(*code)}
+
+
+SYNTH_CODE = ("synth", "geometry", "bop")
 
 
 def merged_models(out: Path) -> Path:
@@ -41,9 +89,12 @@ def make_synth(work: Path, mode: Mode, seed: int) -> Path:
     from posereg.synth import generate_dataset
 
     out = work / "synth"
-    if (out / "test_targets_bop19.json").is_file():
+    real = LMO.is_dir() and YCBV.is_dir()
+    sizes = {"train": [mode.train_scenes, mode.train_images], "test": [1, mode.test_images]}  # scenes, images
+    manifest = _manifest(seed, SYNTH_CODE, mode=mode.name, **sizes, objects="real" if real else "procedural")
+    if reuse(out, out / "test_targets_bop19.json", manifest):
         return out
-    models = merged_models(work / "models_all") if LMO.is_dir() and YCBV.is_dir() else None
+    models = merged_models(work / "models_all") if real else None
     log(f"generating synthetic dataset ({'real objects' if models else 'procedural objects'}) in {out}")
     generate_dataset(
         out,
@@ -68,9 +119,13 @@ def make_clutter(work: Path, mode: Mode, seed: int) -> Path | None:
     if not YCBV.is_dir():
         return None
     out = work / "clutter"
-    if (out / "test_targets_bop19.json").is_file():
-        return out
     images = 120 if mode.name in ("full", "eval") else 12
+    visibility = list(CLUTTER_VISIBILITY)
+    manifest = _manifest(
+        seed, SYNTH_CODE, images=images, objects=list(CLUTTER_OBJECTS), visibility=visibility
+    )
+    if reuse(out, out / "test_targets_bop19.json", manifest):
+        return out
     log(f"generating the cluttered table-top split ({images} images) in {out}")
     generate_dataset(
         out,
@@ -91,8 +146,10 @@ def ycbv_symmetries(work: Path) -> Path | None:
     from posereg.synth.writer import load_models
 
     out = work / "ycbv-models_info-symmetries.json"
-    if out.is_file() or not (YCBV / "models").is_dir():
-        return out if out.is_file() else None
+    if not (YCBV / "models").is_dir():
+        return None
+    if reuse(out, out, _manifest(0, ("geometry",))):
+        return out
     log("finding the YCB-V models' symmetries (posereg symmetries)")
     write_json(out, models_info_with_symmetries(load_models(YCBV / "models")))
     return out
@@ -103,7 +160,8 @@ def make_cache(work: Path, synth: Path, seed: int) -> Path:
     from posereg.data.prepare import build_cache
 
     out = work / "cache-train"
-    if (out / "meta.json").is_file():
+    synth_manifest = json.loads(synth.with_name(f"{synth.name}.inputs.json").read_text())
+    if reuse(out, out / "meta.json", _manifest(seed, ("data", "geometry", "bop"), synth=synth_manifest)):
         return out
     log("preparing the training cache")
     cache, report = build_cache(BopDataset(synth, "synth"), "train", seed=seed, workers=1)

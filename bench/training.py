@@ -41,8 +41,18 @@ def _train_args(net: Network, cache: Path, work: Path, mode: Mode, seed: int, st
     return args
 
 
-def _same_config(run: Path, net: Network, mode: Mode, seed: int, stage: int = 0) -> bool:
-    """Whether the finished run in ``run`` was trained with the configuration this benchmark asks for."""
+def _cache_data(cache: Path) -> dict | None:
+    """What the trainer records as a cache run's ``data`` in config.json (None: no readable meta.json)."""
+    try:
+        meta = json.loads((cache / "meta.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return {"online": False, **meta} if isinstance(meta, dict) else None
+
+
+def _same_config(run: Path, net: Network, mode: Mode, seed: int, cache: Path, stage: int = 0) -> bool:
+    """Whether the finished run in ``run`` was trained with the configuration this benchmark asks for, on
+    ``cache`` (the trainer writes its config with the ``data`` it trained on beside it)."""
     from posereg.training import make_config
 
     iterations, lr = _stage_overrides(net, mode, stage)
@@ -53,7 +63,10 @@ def _same_config(run: Path, net: Network, mode: Mode, seed: int, stage: int = 0)
         have = json.loads((run / "config.json").read_text())
     except (OSError, ValueError):
         return False
-    return have == json.loads(json.dumps(want.to_dict()))
+    if not isinstance(have, dict):
+        return False
+    data = have.pop("data", None)
+    return have == json.loads(json.dumps(want.to_dict())) and data is not None and data == _cache_data(cache)
 
 
 def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, seed: int, parallel: int):
@@ -84,7 +97,7 @@ def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, see
             net, stage = todo.pop(0)
             run = _run_dir(work, net, stage)
             if (run / "best.pt").is_file() and (run / "summary.json").is_file():
-                if _same_config(run, net, mode, seed, stage):
+                if _same_config(run, net, mode, seed, cache, stage):
                     done(net, stage, json.loads((run / "summary.json").read_text()))
                     continue
                 stale = run.with_name(f"{run.name}.stale")

@@ -3,7 +3,9 @@
 Used by the synthetic generator and by VSD. Depth is the z coordinate in the camera frame, in mm;
 0 where no surface is hit. Pixel (u, v) is sampled at image coordinates (u, v): the convention of K in BOP
 and OpenCV (pixel centres at integers), the one ``clouds.backproject`` inverts, so a back-projected render
-lies on the mesh (a half-pixel shift would put it ~0.4 mm off at 0.7 m).
+lies on the mesh (a half-pixel shift would put it ~0.4 mm off at 0.7 m). :class:`MeshHits` says which
+triangle of one mesh rays hit and where in it, so that per-vertex colours can be interpolated per pixel
+(:func:`barycentric`), as a rasteriser would.
 """
 
 from __future__ import annotations
@@ -30,6 +32,11 @@ class DepthRenderer:
         self.K = np.asarray(K, dtype=np.float64)
         self.width, self.height = int(width), int(height)
         self._dirs = _pixel_rays(self.K, self.width, self.height)
+
+    @property
+    def rays(self) -> np.ndarray:
+        """Camera-frame ray direction of every pixel, z = 1 (so a hit is ``depth × ray``): (H, W, 3)."""
+        return self._dirs
 
     def _cast(self, meshes, poses) -> dict:
         scene = o3d.t.geometry.RaycastingScene()
@@ -92,3 +99,37 @@ def render_depth(
     """Depth (H, W) in mm of one mesh at pose (R, t); 0 where the object is absent."""
     depth, _ = DepthRenderer(K, width, height).render([(vertices, faces)], [(R, t)])
     return depth
+
+
+class MeshHits:
+    """One mesh in its own frame, its ray-casting scene built once: which triangle rays hit, and where."""
+
+    def __init__(self, vertices: np.ndarray, faces: np.ndarray):
+        self._scene = o3d.t.geometry.RaycastingScene()
+        self._scene.add_triangles(
+            o3d.core.Tensor(np.asarray(vertices, np.float32)), o3d.core.Tensor(np.asarray(faces, np.uint32))
+        )
+
+    def hit(self, origins: np.ndarray, dirs: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rays origins (N, 3), dirs (N, 3) → the first triangle hit (N,) int64 and its barycentric (u, v)
+        (N, 2): point = (1 − u − v)·a + u·b + v·c. A ray that misses (a silhouette pixel, by rounding) takes
+        the triangle closest to its ``points`` (N, 3): where another mesh of the same surface saw it."""
+        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)  # (N, 6)
+        ans = self._scene.cast_rays(o3d.core.Tensor(rays), nthreads=0)
+        prim = ans["primitive_ids"].numpy().astype(np.int64)  # (N,)
+        uv = ans["primitive_uvs"].numpy().astype(np.float64)  # (N, 2)
+        miss = ~np.isfinite(ans["t_hit"].numpy())
+        if miss.any():
+            near = self._scene.compute_closest_points(o3d.core.Tensor(points[miss].astype(np.float32)))
+            prim[miss] = near["primitive_ids"].numpy().astype(np.int64)
+            uv[miss] = near["primitive_uvs"].numpy()
+        return prim, uv
+
+
+def barycentric(values: np.ndarray, faces: np.ndarray, primitive: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Per-vertex values (V, C) interpolated at points of triangles primitive (N,) with coordinates uv
+    (N, 2) (Open3D's: (1 − u − v)·a + u·b + v·c): (N, C) float64."""
+    tri = np.asarray(faces, np.int64)[primitive]  # (N, 3)
+    X = np.asarray(values, np.float64)
+    u, v = uv[:, 0:1], uv[:, 1:2]  # (N, 1) each
+    return (1.0 - u - v) * X[tri[:, 0]] + u * X[tri[:, 1]] + v * X[tri[:, 2]]
