@@ -4,8 +4,8 @@ Used by the synthetic generator and by VSD. Depth is the z coordinate in the cam
 0 where no surface is hit. Pixel (u, v) is sampled at image coordinates (u, v): the convention of K in BOP
 and OpenCV (pixel centres at integers), the one ``clouds.backproject`` inverts, so a back-projected render
 lies on the mesh (a half-pixel shift would put it ~0.4 mm off at 0.7 m). :class:`MeshHits` says which
-triangle of one mesh rays hit and where in it, so that per-vertex colours can be interpolated per pixel
-(:func:`barycentric`), as a rasteriser would.
+triangle of one mesh rays hit and where in it, so that a surface's colour can be looked up per pixel
+(:meth:`posereg.geometry.colour.SurfaceColour.at`), as a rasteriser would.
 """
 
 from __future__ import annotations
@@ -124,12 +124,3 @@ class MeshHits:
             prim[miss] = near["primitive_ids"].numpy().astype(np.int64)
             uv[miss] = near["primitive_uvs"].numpy()
         return prim, uv
-
-
-def barycentric(values: np.ndarray, faces: np.ndarray, primitive: np.ndarray, uv: np.ndarray) -> np.ndarray:
-    """Per-vertex values (V, C) interpolated at points of triangles primitive (N,) with coordinates uv
-    (N, 2) (Open3D's: (1 − u − v)·a + u·b + v·c): (N, C) float64."""
-    tri = np.asarray(faces, np.int64)[primitive]  # (N, 3)
-    X = np.asarray(values, np.float64)
-    u, v = uv[:, 0:1], uv[:, 1:2]  # (N, 1) each
-    return (1.0 - u - v) * X[tri[:, 0]] + u * X[tri[:, 1]] + v * X[tri[:, 2]]

@@ -5,7 +5,8 @@ capsules, cones, tori — with offsets that break every rotational and mirror sy
 unique (models_info needs no symmetries) and the registration problem is well posed. Overlapping parts
 are fine: the depth renderer ray-casts, it needs no boolean union. Shapes are built at a nominal size
 with random proportions, then scaled to a target diameter; the model frame is centred on its bounding
-box, as BOP models are.
+box, as BOP models are. :data:`SYMMETRIC_KINDS` (a plain box, a can) are the opposite: symmetric in shape,
+for datasets where only their colour (:mod:`posereg.synth.paint`) tells their pose.
 """
 
 from __future__ import annotations
@@ -17,7 +18,14 @@ import trimesh
 
 from posereg.geometry.transforms import axis_angle, diameter_of
 
-__all__ = ["OBJECT_KINDS", "make_object", "procedural_objects", "object_diameters"]
+__all__ = [
+    "OBJECT_KINDS",
+    "SYMMETRIC_KINDS",
+    "make_object",
+    "procedural_objects",
+    "object_diameters",
+    "symmetric_objects",
+]
 
 _SECTIONS = 40  # facets around cylinders/cones: smooth silhouettes at ≤ 400 mm and 0.5 m
 
@@ -166,11 +174,28 @@ _BUILDERS: dict[str, Callable[[Uniform], list[trimesh.Trimesh]]] = {
 OBJECT_KINDS: tuple[str, ...] = tuple(_BUILDERS)
 
 
+def _plain_box(u: Uniform) -> list[trimesh.Trimesh]:
+    """A carton: three distinct side lengths, so its shape is symmetric under the three 180° flips only."""
+    return [_box((100.0, u(55, 80), u(25, 45)))]
+
+
+def _can(u: Uniform) -> list[trimesh.Trimesh]:
+    """A tin can: symmetric under every turn about its axis and under the flip end over end."""
+    return [_cyl(u(28, 45), 100.0)]
+
+
+_SYMMETRIC: dict[str, Callable[[Uniform], list[trimesh.Trimesh]]] = {"box": _plain_box, "can": _can}
+SYMMETRIC_KINDS: tuple[str, ...] = tuple(_SYMMETRIC)
+
+
 def make_object(kind: str, diameter_mm: float, rng: np.random.Generator) -> trimesh.Trimesh:
-    """One object of ``kind`` with random proportions, scaled to ``diameter_mm``, centred on its bbox."""
-    if kind not in _BUILDERS:
-        raise ValueError(f"unknown object kind {kind!r}; known: {', '.join(OBJECT_KINDS)}")
-    mesh = trimesh.util.concatenate(_BUILDERS[kind](lambda lo, hi: float(rng.uniform(lo, hi))))
+    """One object of ``kind`` (:data:`OBJECT_KINDS` or :data:`SYMMETRIC_KINDS`) with random proportions,
+    scaled to ``diameter_mm``, centred on its bbox."""
+    builder = _BUILDERS.get(kind) or _SYMMETRIC.get(kind)
+    if builder is None:
+        known = ", ".join(OBJECT_KINDS + SYMMETRIC_KINDS)
+        raise ValueError(f"unknown object kind {kind!r}; known: {known}")
+    mesh = trimesh.util.concatenate(builder(lambda lo, hi: float(rng.uniform(lo, hi))))
     lo, hi = mesh.bounds
     mesh.apply_translation(-(lo + hi) / 2)
     mesh.apply_scale(diameter_mm / diameter_of(mesh.vertices))
@@ -194,4 +219,10 @@ def procedural_objects(n: int, rng: np.random.Generator) -> list[tuple[str, trim
     if n < 1:
         raise ValueError("need at least one object")
     kinds = [OBJECT_KINDS[i % len(OBJECT_KINDS)] for i in rng.permutation(max(n, len(OBJECT_KINDS)))[:n]]
+    return [(k, make_object(k, float(d), rng)) for k, d in zip(kinds, object_diameters(n, rng), strict=True)]
+
+
+def symmetric_objects(n: int, rng: np.random.Generator) -> list[tuple[str, trimesh.Trimesh]]:
+    """``n`` shape-symmetric objects, boxes and cans in turn, diverse sizes: [(kind, mesh mm)]."""
+    kinds = [SYMMETRIC_KINDS[i % len(SYMMETRIC_KINDS)] for i in range(n)]
     return [(k, make_object(k, float(d), rng)) for k, d in zip(kinds, object_diameters(n, rng), strict=True)]

@@ -6,6 +6,10 @@ a plane, 1–3 occluding distractors, a random elevated camera; depth ray-cast o
 ``mask/`` is each GT pose's exact silhouette, ``mask_visib/`` its visible part with the sensor model's
 border misalignment; ``scene_gt_info.json`` counts describe the exact masks. Each image draws from its own
 generator seeded by (seed, split, scene, image), so results do not depend on the order of generation.
+RGB (docs/SYNTH.md, "Colour"): every surface carries colour — the models' vertex colours (procedural objects
+painted by :mod:`posereg.synth.paint`), patterned distractors and table — lit and exposed by
+:mod:`posereg.synth.lighting`; colour draws come from generators of their own, so depth, masks and GT are
+the same bytes with or without it.
 World frame: z up, the plane's top at z = 0. Camera frame: OpenCV (x right, y down, z forward). Units mm.
 """
 
@@ -26,10 +30,13 @@ import trimesh
 from posereg.bop import io
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import atomic_write, write_json
-from posereg.geometry.render import DepthRenderer
+from posereg.geometry.colour import SurfaceColour
+from posereg.geometry.render import DepthRenderer, MeshHits
 from posereg.geometry.transforms import axis_angle, diameter_of, random_rotation
+from posereg.synth.lighting import sample_lighting, shade
 from posereg.synth.noise import SensorNoise, apply_sensor_noise, incidence_angle, misalign_mask
-from posereg.synth.objects import procedural_objects
+from posereg.synth.objects import procedural_objects, symmetric_objects
+from posereg.synth.paint import ColourMesh, paint_mesh, table_texture
 
 __all__ = ["LM_K", "IMAGE_SIZE", "Model", "generate_dataset", "load_models", "make_models"]
 
@@ -47,6 +54,8 @@ class Model:
     vertices: np.ndarray  # (V, 3) mm
     faces: np.ndarray  # (F, 3)
     info: dict  # models_info entry (diameter, min_*, size_*, optional symmetries)
+    colour: SurfaceColour | None = None  # a loaded model's own colour (vertex colours, a texture), if any
+    painted: ColourMesh | None = None  # a procedural model's painted, finer copy (what its PLY holds)
 
 
 @dataclass
@@ -69,13 +78,14 @@ def _models_info_entry(vertices: np.ndarray) -> dict:
     return e
 
 
-def make_models(n: int, rng: np.random.Generator) -> list[Model]:
-    """``n`` procedural asymmetric objects (ids 1..n) with their models_info entries."""
+def make_models(n: int, rng: np.random.Generator, symmetric: bool = False, first_id: int = 1) -> list[Model]:
+    """``n`` procedural asymmetric objects (ids first_id…) with their models_info entries; ``symmetric``:
+    shape-symmetric boxes and cans instead (:func:`~posereg.synth.objects.symmetric_objects`)."""
     out = []
-    for i, (_, mesh) in enumerate(procedural_objects(n, rng)):
+    for i, (_, mesh) in enumerate((symmetric_objects if symmetric else procedural_objects)(n, rng)):
         V = np.asarray(mesh.vertices, dtype=np.float64)
         F = np.asarray(mesh.faces, dtype=np.int64)
-        out.append(Model(i + 1, V, F, _models_info_entry(V)))
+        out.append(Model(first_id + i, V, F, _models_info_entry(V)))
     return out
 
 
@@ -90,7 +100,8 @@ def _model_files(d: Path) -> dict[int, Path]:
 
 
 def load_models(models_dir: str | Path) -> list[Model]:
-    """Models of a BOP ``models/`` folder with their models_info entries (computed if absent)."""
+    """Models of a BOP ``models/`` folder with their models_info entries (computed if absent) and their
+    colour (:func:`posereg.bop.io.read_model`: vertex colours or a texture; None where a file has neither)."""
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise input_error(models_dir, "models folder not found")
@@ -104,7 +115,7 @@ def load_models(models_dir: str | Path) -> list[Model]:
     for obj_id, p in files.items():
         m = io.read_model(p, obj_id, parsed.get(obj_id))
         info = raw.get(str(obj_id)) if raw is not None else None
-        models.append(Model(obj_id, m.vertices, m.faces, info or _models_info_entry(m.vertices)))
+        models.append(Model(obj_id, m.vertices, m.faces, info or _models_info_entry(m.vertices), m.colour))
     return models
 
 
@@ -327,6 +338,69 @@ def _shade(label: np.ndarray, normals: np.ndarray, K: np.ndarray, albedo: np.nda
     return np.clip(img * 255.0, 0, 255).astype(np.uint8)
 
 
+@dataclass
+class _Colour:
+    """What the RGB render knows of the models: their coloured surfaces and ray-casting scenes."""
+
+    surfaces: list[SurfaceColour]  # per model: its albedo on the faces of ...
+    hits: list[MeshHits]  # ... this mesh in the model frame (the painted copy, or the model itself)
+
+    @staticmethod
+    def of(models: Sequence[Model], colours: np.ndarray) -> _Colour:
+        """Painted copies first, then a model's own colour, else its flat albedo ``colours[k]`` (O, 3)."""
+        surfaces, hits = [], []
+        for m, flat in zip(models, colours, strict=True):
+            if m.painted is not None:
+                surfaces.append(m.painted.surface())
+                hits.append(MeshHits(m.painted.vertices, m.painted.faces))
+                continue
+            F = np.asarray(m.faces)
+            own = (
+                m.colour
+                if m.colour is not None
+                else SurfaceColour(corners=np.broadcast_to(flat, (len(F), 3, 3)))
+            )
+            surfaces.append(own)
+            hits.append(MeshHits(m.vertices, F))
+        return _Colour(surfaces, hits)
+
+
+def _colour_image(
+    renderer: DepthRenderer,
+    cast: tuple[np.ndarray, np.ndarray, np.ndarray],
+    placed: Sequence[_Placed],
+    poses: Sequence[tuple[np.ndarray, np.ndarray]],
+    surfaces: Sequence[SurfaceColour],
+    hits: Sequence[MeshHits],
+    camera: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The RGB image (H, W, 3) uint8 of one scene (:mod:`posereg.synth.lighting`).
+
+    cast: depth, label, normals of the scene's ray cast; placed/poses: its meshes (objects, distractors,
+    the plane last) and model→camera poses; surfaces/hits: the colour of each but the plane and the mesh it
+    lies on. Each pixel's albedo is its surface's colour at the point the pixel sees (ray-cast on that
+    mesh alone: vertex colours interpolated, or the texture), the table's a texture of world xy.
+    """
+    depth, label, normals = cast  # (H, W), (H, W), (H, W, 3)
+    rays = renderer.rays  # (H, W, 3)
+    albedo = np.empty((*label.shape, 3))
+    albedo[:] = rng.uniform(0.2, 0.5)  # the background, a grey wall far away
+    for g, (sc, look, (R, t)) in enumerate(zip(surfaces, hits, poses[: len(surfaces)], strict=True)):
+        sel = label == g  # (H, W)
+        if sel.any():
+            d = rays[sel].astype(np.float64) @ R  # (P, 3) ray directions in the model frame
+            o = np.broadcast_to(-(R.T @ t), d.shape)  # (P, 3) the camera centre there
+            prim, uv = look.hit(o, d, o + depth[sel, None] * d)  # (P,), (P, 2)
+            albedo[sel] = sc.at(prim, np.column_stack([1.0 - uv.sum(1), uv]))
+    R_w2c, t_w2c = camera
+    sel = label == len(placed) - 1  # the table
+    world = (rays[sel] * depth[sel, None] - t_w2c) @ R_w2c  # (P, 3)
+    albedo[sel] = table_texture(rng)(world[:, :2])
+    n = np.where((label >= 0)[..., None], normals, 0.0)  # (H, W, 3); misses get ambient light only
+    return shade(albedo, n, rays, sample_lighting(rng, R_w2c), rng)
+
+
 def _write_rgb(path: Path, rgb: np.ndarray) -> None:
     ok, buf = cv2.imencode(".png", np.ascontiguousarray(rgb[..., ::-1]))
     assert ok
@@ -344,8 +418,12 @@ def _render_image(
     rng: np.random.Generator,
     stable: Mapping[int, tuple[np.ndarray, np.ndarray]] | None = None,
     occluders: tuple[int, int] = (1, 3),
+    colour: tuple[_Colour, np.random.Generator] | None = None,
 ) -> tuple[list[dict], list[dict], dict]:
-    """Render, add noise, write depth/rgb/masks of one image; returns its scene_gt, scene_gt_info, camera."""
+    """Render, add noise, write depth/rgb/masks of one image; returns its scene_gt, scene_gt_info, camera.
+
+    colour: the models' colour and this image's colour generator (None: one flat albedo per object, the
+    ``colours`` (O, 3)); every other draw comes from ``rng``, in the same order either way."""
     K = renderer.K
     low = occluders != (1, 3)  # a cluttered split is seen from lower down, as a robot's camera sees a shelf
     chosen, objects, distractors, plane, R_w2c, t_w2c = sample_scene(
@@ -356,10 +434,27 @@ def _render_image(
     poses = [(R_w2c @ p.R, R_w2c @ p.t + t_w2c) for p in placed]  # model→camera
     depth, label, normals = renderer.render_normals(meshes, poses)  # (H, W), (H, W), (H, W, 3)
 
-    albedo = np.concatenate(
-        [colours[chosen], rng.uniform(0.3, 0.9, size=(len(distractors), 3)), [[0.55, 0.5, 0.45]]]
-    )  # (L, 3)
-    _write_rgb(scene_dir / "rgb" / f"{im_id:06d}.png", _shade(label, normals, K, albedo))
+    base = rng.uniform(0.3, 0.9, size=(len(distractors), 3))  # (D, 3) distractor albedo, drawn either way
+    if colour is None:
+        albedo = np.concatenate([colours[chosen], base, [[0.55, 0.5, 0.45]]])  # (L, 3)
+        rgb = _shade(label, normals, K, albedo)
+    else:
+        col, crng = colour
+        painted = [  # coarser than the models: distractors are plain cartons and tins
+            paint_mesh(d.vertices, d.faces, crng, 2000, b, edge_rel=1 / 30)
+            for d, b in zip(distractors, base, strict=True)
+        ]
+        rgb = _colour_image(
+            renderer,
+            (depth, label, normals),
+            placed,
+            poses,
+            [col.surfaces[i] for i in chosen] + [c.surface() for c in painted],
+            [col.hits[i] for i in chosen] + [MeshHits(c.vertices, c.faces) for c in painted],
+            (R_w2c, t_w2c),
+            crng,
+        )
+    _write_rgb(scene_dir / "rgb" / f"{im_id:06d}.png", rgb)
     measured = depth if noise is None else apply_sensor_noise(depth, normals, K, rng, noise)
     io.write_depth(scene_dir / "depth" / f"{im_id:06d}.png", measured, DEPTH_SCALE)
 
@@ -405,24 +500,49 @@ def _copy_file(src: Path, dst: Path) -> None:
         f.write(src.read_bytes())
 
 
+def _texture_files(ply: Path) -> list[str]:
+    """The texture images a PLY names in its header (``comment TextureFile NAME``), relative to it."""
+    with open(ply, "rb") as f:
+        head = f.read(4096)
+    head = head.split(b"end_header")[0].decode("ascii", errors="replace")
+    return [
+        line.split(None, 2)[2].strip()
+        for line in head.splitlines()
+        if line.startswith("comment TextureFile ")
+    ]
+
+
 def _write_models(root: Path, models: Sequence[Model], models_dir: Path | None) -> None:
-    """models/ and models_eval/: the given BOP files byte for byte, or the procedural meshes."""
+    """models/ and models_eval/: the given BOP files byte for byte, or the procedural meshes (their
+    painted, finer copies when they have colour)."""
     for sub in ("models", "models_eval"):
         src_dir = models_dir
         if models_dir is not None and sub == "models_eval" and (models_dir.parent / sub).is_dir():
             src_dir = models_dir.parent / sub  # the dataset's own resampled eval models
         for m in models:
             dst = root / sub / f"obj_{m.obj_id:06d}.ply"
-            if src_dir is None:
+            if src_dir is None and m.painted is not None:
+                io.write_model_ply(dst, m.painted.vertices, m.painted.faces, m.painted.colours)
+            elif src_dir is None:
                 io.write_model_ply(dst, m.vertices, m.faces)
             else:
-                _copy_file(
-                    src_dir / dst.name if (src_dir / dst.name).is_file() else models_dir / dst.name, dst
-                )
+                src = src_dir / dst.name if (src_dir / dst.name).is_file() else models_dir / dst.name
+                _copy_file(src, dst)
+                for name in _texture_files(src):  # a textured model's images travel with it
+                    if (src.parent / name).is_file() and not (dst.parent / name).exists():
+                        _copy_file(src.parent / name, dst.parent / name)
         if src_dir is not None and (src_dir / "models_info.json").is_file():
             _copy_file(src_dir / "models_info.json", root / sub / "models_info.json")
         else:
             write_json(root / sub / "models_info.json", {str(m.obj_id): m.info for m in models})
+
+
+def _paint_models(models: Sequence[Model], seed: int, n_asymmetric: int) -> None:
+    """Paint procedural models (:func:`~posereg.synth.paint.paint_mesh`), each from its own generator; the
+    symmetric ones (after the first ``n_asymmetric``) get 3–5 logos, so that colour breaks their symmetry."""
+    for k, m in enumerate(models):
+        logos = (1, 4) if k < n_asymmetric else (3, 5)
+        m.painted = paint_mesh(m.vertices, m.faces, np.random.default_rng([seed, 0xC1, k]), logos=logos)
 
 
 def _per_split(value: int | Mapping[str, int], split: str, what: str) -> int:
@@ -446,6 +566,8 @@ def generate_dataset(
     table_top: bool = False,
     visibility: tuple[float, float] | None = None,
     obj_ids: Sequence[int] | None = None,
+    colour: bool = True,
+    symmetric_objects: int = 0,
 ) -> dict:
     """Write a synthetic BOP dataset to ``out`` and return a summary.
 
@@ -454,9 +576,12 @@ def generate_dataset(
     number for every split, or ``{split: n}``. ``noise=None``: perfect depth and exact masks. ``progress(done,
     total)`` after every image. ``table_top``: objects rest on their stable poses (:func:`stable_rotations`);
     ``visibility`` (lo, hi): test targets are the instances with lo ≤ visib_fract ≤ hi only (default: BOP's
-    ≥ 0.1); ``obj_ids``: only these models of ``models_dir``. Built in a hidden sibling folder, moved into
-    place when complete; a non-empty ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects",
-    "splits": {split: {"scenes", "images", "instances"}}, "targets", "seconds"}``.
+    ≥ 0.1); ``obj_ids``: only these models of ``models_dir``. ``colour``: painted models and a lit RGB
+    (``False``: one flat colour per object, colourless PLY; depth, masks and GT are the same bytes either
+    way); ``symmetric_objects``: that many shape-symmetric boxes and cans after the procedural objects,
+    told apart only by colour. Built in a hidden sibling folder, moved into place when complete; a non-empty
+    ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects", "splits": {split: {"scenes",
+    "images", "instances"}}, "targets", "seconds"}``.
     """
     t0 = time.perf_counter()
     out = Path(out)
@@ -474,7 +599,11 @@ def generate_dataset(
     if total == 0:
         raise PoseregError("nothing to generate: every split has 0 scenes or 0 images")
 
+    if int(symmetric_objects) != symmetric_objects or symmetric_objects < 0:
+        raise PoseregError(f"symmetric_objects must be a non-negative integer, got {symmetric_objects!r}")
     if models_dir is not None:
+        if symmetric_objects:
+            raise PoseregError("symmetric_objects are procedural: they cannot join a models folder")
         models_dir = Path(models_dir)
         models = load_models(models_dir)
         if obj_ids is not None:
@@ -486,7 +615,12 @@ def generate_dataset(
         if n_objects < 1:
             raise PoseregError(f"n_objects must be at least 1, got {n_objects}")
         models = make_models(n_objects, np.random.default_rng([seed, 0x0B]))
+        sym_rng = np.random.default_rng([seed, 0x5B])
+        models += make_models(int(symmetric_objects), sym_rng, symmetric=True, first_id=n_objects + 1)
     colours = np.random.default_rng([seed, 0xC0]).uniform(0.35, 1.0, size=(len(models), 3))  # (O, 3) albedo
+    if colour and models_dir is None:
+        _paint_models(models, seed, n_objects)
+    painted = _Colour.of(models, colours) if colour else None
     stable = {i: stable_rotations(m) for i, m in enumerate(models)} if table_top else None
     lo, hi = visibility if visibility is not None else (0.1, 1.0)
     occluders = (2, 5) if visibility is not None else (1, 3)  # a visibility range asks for clutter
@@ -525,8 +659,18 @@ def generate_dataset(
                 scene_gt, scene_info, scene_cam = {}, {}, {}
                 for im_id in range(n_images):
                     rng = np.random.default_rng([seed, tag, scene_id, im_id])
+                    crng = np.random.default_rng([seed, tag, scene_id, im_id, 0xC2])  # colour draws only
                     gts, infos, cam = _render_image(
-                        scene_dir, im_id, models, colours, renderer, noise, rng, stable, occluders
+                        scene_dir,
+                        im_id,
+                        models,
+                        colours,
+                        renderer,
+                        noise,
+                        rng,
+                        stable,
+                        occluders,
+                        None if painted is None else (painted, crng),
                     )
                     scene_gt[str(im_id)], scene_info[str(im_id)], scene_cam[str(im_id)] = gts, infos, cam
                     n_inst += len(gts)
