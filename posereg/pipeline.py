@@ -118,6 +118,7 @@ class ExportReport:
     n_images_skipped: int = 0  # images whose targets were all done before (resume)
     failures: list[Failure] = field(default_factory=list)
     stage_seconds: dict[str, list[float]] = field(default_factory=dict)
+    colour: bool = False  # the images' colour was handed to the method (export_dataset's ``colour``)
 
     def median_ms(self) -> dict[str, float]:
         """Median milliseconds per instance for each stage, plus 'total'."""
@@ -512,7 +513,7 @@ def _export_locked(
         for k, ts in group_by_image(targets).items()
     }
     todo = [k for k, ts in by_image.items() if ts]
-    report = ExportReport(out_csv, n_images_skipped=len(by_image) - len(todo))
+    report = ExportReport(out_csv, n_images_skipped=len(by_image) - len(todo), colour=colour)
     earlier = {(e.scene_id, e.im_id) for e in kept}  # images with rows already: their time adds up
     files = _SceneFiles(dataset, split)
     model_cache: dict[int, ObjectModel] = {}

@@ -126,6 +126,39 @@ def test_textured_obj_with_mtl(tmp_path):
     np.testing.assert_allclose(col, [[1, 0, 0], [0, 0, 1]], atol=1e-6)
 
 
+def _bop_textured_ply(folder, with_texture: bool = True):
+    """BOP's textured PLY (YCB-V, HOPE): texture_u / texture_v per vertex and a TextureFile comment; the
+    texture's left half red, its right half blue, mapped onto the cube's −x and +x halves."""
+    from PIL import Image
+
+    mesh = trimesh.creation.box((100.0, 100.0, 100.0))
+    V, F = mesh.vertices, mesh.faces
+    uv = np.c_[(V[:, 0] > 0) * 0.5 + 0.25, np.full(len(V), 0.5)]
+    if with_texture:
+        tex = np.zeros((8, 8, 3), np.uint8)
+        tex[:, :4], tex[:, 4:] = [255, 0, 0], [0, 0, 255]
+        Image.fromarray(tex).save(folder / "obj_000001.png")
+    head = ["ply", "format ascii 1.0", "comment TextureFile obj_000001.png", f"element vertex {len(V)}"]
+    head += [f"property float {k}" for k in ("x", "y", "z", "texture_u", "texture_v")]
+    head += [f"element face {len(F)}", "property list uchar int vertex_indices", "end_header"]
+    rows = [f"{a} {b} {c} {u} {v}" for (a, b, c), (u, v) in zip(V, uv, strict=True)]
+    rows += [f"3 {i} {j} {k}" for i, j, k in F]
+    (folder / "obj_000001.ply").write_text("\n".join(head + rows) + "\n")
+    return folder / "obj_000001.ply"
+
+
+def test_textured_ply_as_bop_writes_it(tmp_path):
+    model = io.read_model(_bop_textured_ply(tmp_path), 1)
+    assert model.colour is not None and model.colour.image is not None
+    col = colours_at(model.vertices, model.faces, model.colour, np.array([[-50.0, 0, 0], [50.0, 0, 0]]))
+    np.testing.assert_allclose(col, [[1, 0, 0], [0, 0, 1]], atol=1e-6)
+
+
+def test_missing_texture_is_no_colour_not_a_crash(tmp_path):
+    model = io.read_model(_bop_textured_ply(tmp_path, with_texture=False), 1)
+    assert model.colour is None and len(model.faces) == 12
+
+
 def test_uncoloured_mesh_has_no_colour(tmp_path):
     path = tmp_path / "obj_000001.ply"
     io.write_model_ply(path, np.asarray(_box().vertices), np.asarray(_box().faces))
@@ -196,3 +229,72 @@ def test_view_refuses_a_colour_image_of_another_size():
 
     with pytest.raises(PoseregError, match="colour image"):
         View(np.ones((4, 5)), np.ones((4, 5), bool), np.eye(3), np.zeros((4, 6, 3), np.uint8))
+
+
+@pytest.fixture(scope="module")
+def flipped_frame(tmp_path_factory) -> dict:
+    """A painted box rendered with its RGB, its model as a vertex-coloured PLY, and an init at its 180° turn
+    about z (where depth alone stays)."""
+    d = tmp_path_factory.mktemp("colour-frame")
+    model = _painted(_box(), _halves)
+    T = _pose(axis_angle(np.array([1.0, 0.3, 0.2]), 0.6))
+    depth, mask, rgb = _render(model, T)
+    flip = np.eye(4)
+    flip[:3, :3] = axis_angle(np.array([0.0, 0.0, 1.0]), np.pi)
+    init = T @ flip
+    mesh = trimesh.Trimesh(model.vertices, model.faces, process=False)
+    V = model.vertices
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=(_halves(V) * 255).astype(np.uint8))
+    files = {k: d / n for k, n in [("depth", "depth.png"), ("mask", "mask.png"), ("rgb", "rgb.png")]}
+    files["model"] = d / "obj_000001.ply"
+    files["init"] = d / "init.json"
+    io.write_depth(files["depth"], depth, 1.0)
+    io.write_mask(files["mask"], mask)
+    from posereg.viz import write_png
+
+    write_png(files["rgb"], rgb)
+    files["model"].write_bytes(mesh.export(file_type="ply"))
+    io.write_json(files["init"], {"R": init[:3, :3].tolist(), "t": init[:3, 3].tolist()})
+    return {"files": files, "T": T, "depth": depth, "rgb": rgb}
+
+
+def _cli_pose(files: dict, tmp_path, *extra) -> dict:
+    from posereg.cli import main
+
+    out = tmp_path / "pose.json"
+    args = [
+        "register",
+        files["depth"],
+        files["mask"],
+        files["model"],
+        "--K",
+        ",".join(map(str, K[[0, 1, 0, 1], [0, 1, 2, 2]])),
+    ]
+    args += ["--method", "icp", "--init", files["init"], "--out", out, *extra]
+    assert main([str(a) for a in args]) == 0
+    return io.load_json(out)
+
+
+def test_register_rgb_turns_the_flip_and_records_it(flipped_frame, tmp_path):
+    f, T = flipped_frame["files"], flipped_frame["T"]
+    with_rgb = _cli_pose(f, tmp_path, "--rgb", f["rgb"])
+    assert with_rgb["colour"] is True and with_rgb["rgb"] == str(f["rgb"])
+    assert rotation_error_deg(np.array(with_rgb["R"]), T[:3, :3]) < 2.0
+    off = _cli_pose(f, tmp_path, "--rgb", f["rgb"], "--no-colour")
+    assert off["colour"] is False
+    assert rotation_error_deg(np.array(off["R"]), T[:3, :3]) > 170.0
+    depth_only = _cli_pose(f, tmp_path)
+    assert depth_only["colour"] is False and depth_only["R"] == off["R"] and depth_only["t"] == off["t"]
+
+
+def test_register_refuses_an_rgb_of_another_size(flipped_frame, tmp_path, capsys):
+    from posereg.cli import main
+    from posereg.viz import write_png
+
+    f = flipped_frame["files"]
+    small = tmp_path / "small.png"
+    write_png(small, flipped_frame["rgb"][:240, :320])
+    args = ["register", f["depth"], f["mask"], f["model"], "--K", "572.4,573.6,320,240", "--rgb", small]
+    assert main([str(a) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "small.png" in err[0] and "320x240" in err[0] and "Traceback" not in err[0]

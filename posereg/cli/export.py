@@ -97,6 +97,7 @@ def bop_export(
     precision: mo.Precision = "auto",
     threads: mo.Threads = None,
     seed: mo.Seed = 0,
+    colour: mo.UseColour = True,
     cache_dir: mo.CacheDir = None,
     detections: Path = typer.Option(
         None,
@@ -135,7 +136,17 @@ def bop_export(
     elif min_score is not None:
         raise input_error("--min-score", "applies to --detections")
     options = mo.MethodOptions(
-        method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
+        method,
+        checkpoint,
+        icp,
+        icp_candidates,
+        icp_keep,
+        hypotheses,
+        device,
+        precision,
+        threads,
+        seed,
+        colour,
     )
     meth = options.build()
     out_csv = Path(out)
@@ -163,12 +174,14 @@ def bop_export(
             provenance=provenance(options, meth),
             detections=detections,
             min_score=min_score,
+            colour=colour,
         )
 
     summary = Table(title=f"{meth.name} → {out_csv}", show_header=False)
     summary.add_row("images", f"{report.n_images} done, {report.n_images_skipped} done before (resumed)")
     summary.add_row("targets", str(report.n_targets))
     summary.add_row("instances", f"{report.n_instances} attempted, {report.n_rows} rows written")
+    summary.add_row("colour", "matched (rgb/ or gray/)" if report.colour else "not used (depth only)")
     summary.add_row("failures", str(len(report.failures)))
     for reason, n in Counter(_reason_kind(f.reason) for f in report.failures).most_common(8):
         summary.add_row("", f"{n} × {reason}")

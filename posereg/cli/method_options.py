@@ -80,6 +80,14 @@ CacheDir = Annotated[
         "'off' disables it).",
     ),
 ]
+UseColour = Annotated[
+    bool,
+    typer.Option(
+        "--colour/--no-colour",
+        help="With --icp: also rank poses by how well the model's colours match the image, where both have "
+        "colour (--rgb; bop-export: the split's rgb/ or gray/), and try the turns depth cannot tell apart.",
+    ),
+]
 Seed = Annotated[int, typer.Option("--seed", help="Seed of the cloud sampling and RANSAC.")]
 
 
@@ -97,6 +105,7 @@ class MethodOptions:
     precision: str
     threads: int | None
     seed: int
+    colour: bool = True
 
     def build(self) -> RegistrationMethod:
         from posereg.methods.registry import make_method
@@ -111,6 +120,7 @@ class MethodOptions:
             icp="point" if self.icp else None,
             icp_candidates=self.icp_candidates,
             icp_keep=self.icp_keep,
+            colour=self.colour,
             device=self.device,
             seed=self.seed,
             **learned,

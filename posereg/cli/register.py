@@ -133,7 +133,10 @@ def register(
     out: Path = typer.Option(None, "--out", help="Write the pose as JSON here."),
     overlay: Path = typer.Option(None, "--overlay", help="Write a PNG of the model drawn at the pose."),
     rgb: Path = typer.Option(
-        None, "--rgb", help="Draw the overlay on this RGB image (default: coloured depth)."
+        None,
+        "--rgb",
+        help="The colour image in the depth frame (same size): the verification matches the model's "
+        "colours to it (see --no-colour) and the overlay is drawn on it (default: coloured depth).",
     ),
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
@@ -145,6 +148,7 @@ def register(
     precision: mo.Precision = "auto",
     threads: mo.Threads = None,
     seed: mo.Seed = 0,
+    colour: mo.UseColour = True,
     cache_dir: mo.CacheDir = None,
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
@@ -176,15 +180,23 @@ def register(
     if (warning := io.model_units_warning(obj)) is not None:
         err_console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
     T0 = read_init(init) if init is not None else None
-    image = io.read_image(rgb) if rgb is not None else None
-    if image is not None and image.shape[:2] != depth_mm.shape:
-        raise input_error(
-            rgb,
-            f"image is {image.shape[1]}x{image.shape[0]}, depth is {depth_mm.shape[1]}x{depth_mm.shape[0]}",
-        )
+    image = io.read_colour(rgb, depth_mm.shape) if rgb is not None else None  # (H, W, 3)
     meth = mo.MethodOptions(
-        method, checkpoint, icp, icp_candidates, icp_keep, hypotheses, device, precision, threads, seed
+        method,
+        checkpoint,
+        icp,
+        icp_candidates,
+        icp_keep,
+        hypotheses,
+        device,
+        precision,
+        threads,
+        seed,
+        colour,
     ).build()
+    from posereg.pipeline import uses_colour
+
+    colour_used = image is not None and obj.colour is not None and uses_colour(meth)
     where = f"{mask}"
     res = estimate_pose(
         depth_mm,
@@ -196,6 +208,7 @@ def register(
         init=T0,
         rng=np.random.default_rng(seed),
         where=where,
+        rgb=image if colour_used else None,
     )
 
     if det_score is not None:
@@ -211,11 +224,15 @@ def register(
     console.print(table)
 
     files = {"depth": str(depth), "mask": str(mask), "model": str(model)}
+    if rgb is not None:
+        files["rgb"] = str(rgb)
     if out is not None:
-        write_json(out, pose_record(res, meth.name, files))
+        write_json(out, {**pose_record(res, meth.name, files), "colour": colour_used})
         console.print(f"pose written to {out}")
     if overlay is not None:
         from posereg.viz import write_overlay
 
+        if image is not None and image.dtype != np.uint8:  # a 16-bit image, read as floats in [0, 1]
+            image = (image * 255).astype(np.uint8)
         write_overlay(overlay, obj, cam.K, (res.R, res.t), rgb=image, depth_mm=depth_mm, mask=mask_b)
         console.print(f"overlay written to {overlay}")

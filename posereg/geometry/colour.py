@@ -19,9 +19,6 @@ import numpy as np
 
 from posereg._open3d import o3d
 
-# a channel whose model colours vary less than this (std, in [0, 1] units) carries no evidence: its
-# correlation is shrunk towards 0 rather than amplified from noise
-COLOUR_STD_FLOOR = 0.03
 MIN_COLOUR_POINTS = 20  # fewer visible points on the mask: no colour evidence (correlation 0)
 
 
@@ -106,8 +103,8 @@ def _texture_image(material) -> np.ndarray | None:
     if img is None:
         return None
     arr = np.asarray(img.convert("RGB") if hasattr(img, "convert") else img)
-    if arr.ndim != 3 or arr.shape[0] == 0 or arr.shape[1] == 0:
-        return None
+    if arr.ndim != 3 or arr.shape[0] == 0 or arr.shape[1] == 0 or np.ptp(arr) == 0:
+        return None  # no image, or one colour (trimesh's stand-in for a texture file it could not find)
     return _rgb01(arr).astype(np.float32)
 
 
@@ -127,14 +124,17 @@ def colours_at(
     return colour.at(face, bary)
 
 
-def colour_correlation(model: np.ndarray, image: np.ndarray, weights: np.ndarray) -> np.ndarray:
+def colour_correlation(
+    model: np.ndarray, image: np.ndarray, weights: np.ndarray, std_floor: float = 0.1
+) -> np.ndarray:
     """Per pose, the mean over R, G, B of the weighted Pearson correlation between model colours and the
     image colours they land on. model (S, 3), image (H, S, 3), weights (H, S) ≥ 0 (0: not counted) → (H,)
     in [−1, 1]; 0 where fewer than MIN_COLOUR_POINTS count.
 
     A gain and offset per channel cancel, so the model's albedo may be darker and of another white balance
     than the camera's image. A channel the model barely varies in is shrunk towards 0 (its std floored at
-    COLOUR_STD_FLOOR): a one-colour object gives no evidence either way.
+    ``std_floor``, [0, 1] units): a one-colour object, whose scan shading is all it varies by, gives little
+    evidence either way.
 
     >>> m = np.random.default_rng(0).random((50, 3))
     >>> float(colour_correlation(m, (0.5 * m + 0.1)[None], np.ones((1, 50)))[0]) > 0.99
@@ -151,5 +151,5 @@ def colour_correlation(model: np.ndarray, image: np.ndarray, weights: np.ndarray
     var_m = np.einsum("hs,hsc->hc", w, dm * dm) / ns
     var_i = np.einsum("hs,hsc->hc", w, di * di) / ns
     std_m = np.sqrt(var_m)
-    r = cov / (np.maximum(std_m, COLOUR_STD_FLOOR) * np.sqrt(var_i) + 1e-12)  # (H, 3)
+    r = cov / (np.maximum(std_m, std_floor) * np.sqrt(var_i) + 1e-12)  # (H, 3)
     return np.where(n >= MIN_COLOUR_POINTS, np.clip(r, -1.0, 1.0).mean(1), 0.0)

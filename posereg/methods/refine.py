@@ -20,7 +20,14 @@ import numpy as np
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.colour import colours_at
-from posereg.geometry.surface import SurfaceCache, SurfaceDistance, SurfaceParams, model_key, scene_cloud
+from posereg.geometry.surface import (
+    SurfaceCache,
+    SurfaceDistance,
+    SurfaceGrid,
+    SurfaceParams,
+    model_key,
+    scene_cloud,
+)
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 from posereg.methods.config import VerifyConfig
 from posereg.methods.icp import run_icp
@@ -109,14 +116,9 @@ class Refined(RegistrationMethod):
             order = np.argsort(ranking, kind="stable")  # ties: the better start
             picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
         if colour is not None and samples is not None:  # the picks' turns that depth cannot tell apart
-            turns, _ = self._turns(model, samples[0])  # (K, 4, 4) model frame
-            turned = (aligned[picks[: cfg.colour_turned]][:, None] @ turns[None]).reshape(
-                -1, 4, 4
-            )  # (n·K, 4, 4)
-            turned = align_batch(near, normals, sub, turned, coarse_mm, cfg.coarse_iterations)
-            aligned = np.concatenate([aligned[picks], turned])  # (keep + n·K, 4, 4)
-            order = np.argsort(cost(rank_pts, aligned), kind="stable")
-            picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
+            aligned, picks = self._turned(
+                model, colour, samples, aligned, picks, near, normals, sub, cost, rank_pts
+            )
         pull, floor = None, None
         if sil is not None and samples is not None:  # the mask at the ranking cost's rate, both as L1 costs
             pull = MaskPull(sil, *samples, weight=cfg.pull_weight, max_px=cfg.pull_max_px)
@@ -170,8 +172,40 @@ class Refined(RegistrationMethod):
         key = (*model_key(model), model.colour.digest())
         if key not in self._sample_colours:
             self._sample_colours[key] = colours_at(model.vertices, model.faces, model.colour, samples[0])
-        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px)
+        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, cfg.colour_std_floor)
         return match, self._sample_colours[key]
+
+    def _turned(
+        self,
+        model: ObjectModel,
+        colour: tuple[ColourMatch, np.ndarray],
+        samples: tuple[np.ndarray, np.ndarray],
+        aligned: np.ndarray,
+        picks: list,
+        near: SurfaceGrid,
+        normals: np.ndarray,
+        sub: np.ndarray,
+        cost: Callable,
+        rank_pts: np.ndarray,
+    ) -> tuple[np.ndarray, list]:
+        """The coarse poses (H', 4, 4) and new picks once the best picks' turns are in: each turn (of
+        ``colour_turned`` picks, :mod:`posereg.methods.turns`) aligned coarsely, kept only when its colour
+        correlation beats the pick it turns by ``colour_turn_margin`` (a turn that only depth noise or a
+        print repeated on both sides favours stays out), then all ranked again."""
+        cfg = self.config
+        match, colours = colour
+        turns, _ = self._turns(model, samples[0])  # (K, 4, 4) model frame
+        src = aligned[picks[: cfg.colour_turned]]  # (n, 4, 4)
+        turned = (src[:, None] @ turns[None]).reshape(-1, 4, 4)  # (n·K, 4, 4)
+        turned = align_batch(near, normals, sub, turned, cfg.coarse_distances_mm, cfg.coarse_iterations)
+        r_src = match.correlation(*samples, colours, src)  # (n,)
+        r_turned = match.correlation(*samples, colours, turned).reshape(len(src), len(turns))  # (n, K)
+        better = (r_turned >= r_src[:, None] + cfg.colour_turn_margin).reshape(-1)  # (n·K,)
+        if not better.any():
+            return aligned, picks
+        pool = np.concatenate([aligned[picks], turned[better]])  # (keep + kept turns, 4, 4)
+        order = np.argsort(cost(rank_pts, pool), kind="stable")
+        return pool, [order[i] for i in self._distinct(pool[order], model)][: cfg.keep]
 
     def _turns(self, model: ObjectModel, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The model's turns (K, 4, 4) and continuous axes (C, 6) (:mod:`posereg.methods.turns`), once."""

@@ -291,10 +291,13 @@ class ColourMatch:
     visible camera-facing sample that lands on the mask at least ``inset_px`` inside its border (colour and
     depth edges disagree by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few
     pixels off still matches its print), by :func:`~posereg.geometry.colour.colour_correlation`: gain and
-    offset per channel cancel, so a model's albedo matches the camera's exposure and white balance.
+    offset per channel cancel, so a model's albedo matches the camera's exposure and white balance; a
+    channel the model's visible part varies less in than ``std_floor`` weighs less (no print to match).
     """
 
-    def __init__(self, silhouette: Silhouette, rgb: np.ndarray, blur_px: float, inset_px: float):
+    def __init__(
+        self, silhouette: Silhouette, rgb: np.ndarray, blur_px: float, inset_px: float, std_floor: float
+    ):
         import cv2
 
         self.silhouette = silhouette
@@ -302,6 +305,7 @@ class ColourMatch:
         img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)  # (H, W, 3)
         self.image = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
         self.inset_px = float(inset_px)
+        self.std_floor = float(std_floor)
 
     def correlation(
         self, samples: np.ndarray, normals: np.ndarray, colours: np.ndarray, poses: np.ndarray
@@ -314,4 +318,4 @@ class ColourMatch:
         _, seen, off, (cu, cv) = sil.project(samples, normals, poses)  # (H, S) …
         on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
         image = self.image[cv + sil.v0, cu + sil.u0]  # (H, S, 3): on the mask, the crop pixel is exact
-        return colour_correlation(colours, image, on.astype(np.float64))
+        return colour_correlation(colours, image, on.astype(np.float64), self.std_floor)
