@@ -202,8 +202,9 @@ def test_free_space_charges_a_surface_in_front_of_the_observed_depth_only(half_h
 
 
 def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(half_hidden_bar):
-    """Both poses put every target point on the bar (the distance ranking cannot tell them apart); only the
-    view shows that the slid one would cover the wall beside the mask."""
+    """Both poses put every target point on the bar: their truncated distances differ by a fraction of a
+    millimetre (0.58 vs 0.69 mm, the samples' spacing), while the view shows that the slid one would cover
+    the wall beside the mask. (That the silhouette alone decides such a case: tests/test_view_terms.py.)"""
     model, true, slid, view = half_hidden_bar
     y = target_cloud(view.depth_mm, view.mask, K, model.size, np.random.default_rng(0))
 
@@ -212,7 +213,7 @@ def test_refine_with_the_view_rejects_a_pose_that_only_fits_the_visible_points(h
             return RegistrationResult(slid[:3, :3], slid[:3, 3], 0.5, candidates=np.stack([slid, true]))
 
     trunc = surface_fitness(SurfaceCache().index(model), y, np.stack([slid, true]), 10.0)[1]
-    assert np.all(trunc < 1.0), trunc
+    assert np.all(trunc < 1.0) and abs(trunc[0] - trunc[1]) < 0.3, trunc  # mm
     res = Refined(SlidFirst()).register(model, y, None, view)
     # to the mask's resolution: a pixel at the visible end, 60 mm from the centre, is 1.2 mm there (1.15°)
     assert np.linalg.norm(res.t - true[:3, 3]) < 2.0 and rotation_error_deg(res.R, np.eye(3)) < 1.2
