@@ -38,7 +38,64 @@ def test_the_learned_method_defaults_to_the_shipped_weights_and_24_hypotheses():
 
 
 @needs_weights
+def test_the_file_is_the_one_its_record_names():
+    import hashlib
+
+    info = shipped_info("dcp-mn")
+    assert len(info["sha256"]) == 64 and hashlib.sha256(SHIPPED.read_bytes()).hexdigest() == info["sha256"]
+
+
+@pytest.fixture(scope="module")
+def held_out_pairs():
+    """10 pairs rendered as training renders them, of procedural objects the shipped run never drew (ids ≥
+    its n_procedural, RenderedPairs(held_out=True)), in clutter with the sensor model: (model, target mm,
+    R, t mm)."""
+    from posereg.bop.types import ObjectModel
+    from posereg.data.rendered import RenderedPairs, RenderSpec
+
+    info = shipped_info("dcp-mn")
+    spec = RenderSpec(n_procedural=info["data"]["n_procedural"])
+    model = info["recipe"]["model"]
+    ds = RenderedPairs([], model["n_source"], model["n_target"], 0.0667, seed=0, spec=spec, held_out=True)
+    rng = np.random.default_rng(2024)
+    out = []
+    while len(out) < 10:
+        m, _ = ds._object(rng)
+        if (r := ds.render_target(m, rng)) is not None:
+            out.append((ObjectModel(0, m.vertices, m.faces, m.info["diameter"]), *r))
+    return out
+
+
+@needs_weights
+def test_the_shipped_network_alone_beats_a_random_one_on_held_out_pairs(held_out_pairs, tmp_path):
+    """The network alone (no +icp, whose verification finds poses without any network): the shipped weights
+    put 9 of these 10 within 15° (0.9–10.0°), random weights of the same net none."""
+    import torch
+
+    from posereg.methods.registry import make_method
+    from posereg.models.build import build_model
+    from posereg.training import load_checkpoint, save_checkpoint
+
+    torch.set_num_threads(1)
+    _, config, _ = load_checkpoint(SHIPPED)
+    torch.manual_seed(0)
+    random = tmp_path / "random.pt"
+    save_checkpoint(random, build_model(config), config)
+
+    def within_15(checkpoint) -> float:
+        method = make_method("dcp-mn", checkpoint=checkpoint, device="cpu")
+        return float(
+            np.mean([rotation_error_deg(method.register(m, y).R, R) < 15.0 for m, y, R, _ in held_out_pairs])
+        )
+
+    shipped, untrained = within_15(None), within_15(random)
+    assert shipped >= 0.5 and shipped >= untrained + 0.4, (shipped, untrained)
+
+
+@needs_weights
 def test_register_without_a_checkpoint_recovers_a_rendered_pose(frame, tmp_path):  # noqa: F811
+    """The default pipeline (the shipped weights + 24 hypotheses + +icp) end to end; +icp verifies the
+    hypotheses themselves, so this holds with random weights too: the weights' own test is the one above."""
     out = tmp_path / "pose.json"
     assert run([*base_args(frame), "--K", KARG, "--depth-scale", 0.1, "--out", out, "--device", "cpu"]) == 0
     pose = json.loads(out.read_text())
