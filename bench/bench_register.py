@@ -68,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
             rows[kind][1].append(sum(json.loads(out.read_text())["timings_s"].values()))
     helps = [_posereg("--help", env=env)[0] for _ in range(args.runs)]
     env_export = {**env, "POSEREG_CACHE_DIR": str(warm_dir)}
-    per_instance = []
+    per_instance, rows_written = [], 0
     for i in range(args.runs):
         csv, summary = work / f"export{i}.csv", work / f"export{i}.json"
         _posereg(
@@ -85,7 +85,9 @@ def main(argv: list[str] | None = None) -> int:
             *METHOD,
             env=env_export,
         )
-        total = json.loads(summary.read_text())["median_ms"].get("total")
+        figures = json.loads(summary.read_text())
+        rows_written = int(figures["rows"])  # the instances exported (the same every run)
+        total = figures["median_ms"].get("total")
         if total is not None:
             per_instance.append(total / 1000.0)  # median ms per instance, target cloud + method + ICP
     shutil.rmtree(work, ignore_errors=True)
@@ -97,11 +99,13 @@ def main(argv: list[str] | None = None) -> int:
         walls, inner = rows[kind]
         ratio = med(inner) / export_s
         print(f"| `register` {kind} | {med(walls):.2f} | {1000 * med(inner):.0f} | {ratio:.2f} |")
-    print(f"| `bop-export` (8 LM-O instances, warm cache) per instance | – | {1000 * export_s:.0f} | 1.00 |")
+    where = f"{rows_written} {args.root.name} instances, warm cache"
+    print(f"| `bop-export` ({where}) per instance | – | {1000 * export_s:.0f} | 1.00 |")
     print(f"| `posereg --help` | {med(helps):.2f} | – | – |")
     print()
     print(
-        f"Method: `{' '.join(METHOD)}` on LM-O scene 2 image 3: obj 1 (register), all 8 instances (export)."
+        f"Method: `{' '.join(METHOD)}` on {args.root.name} scene 2 image 3: obj 1 (register), all "
+        f"{rows_written} instances of the split (export)."
     )
     return 0
 

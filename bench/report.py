@@ -1,10 +1,16 @@
 """The benchmark's report: BENCHMARKS.md (tables, targets, training, the focused scripts' sections; the
-hand-written reading of an existing file kept) and the JSON of its figures beside it."""
+hand-written reading of an existing file kept, marked stale unless stamped for this commit and mode) and the
+JSON of its figures beside it.
+
+    python -m bench.report --stamp BENCHMARKS.md   # the reading was written for this file's run
+"""
 
 from __future__ import annotations
 
+import json
 import os
 import platform
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -34,14 +40,54 @@ COLS = (
 
 
 def table(rows: list[Row]) -> str:
-    head = ["Method", *(c for _, c in COLS), "matches (pred / true)", "ms / inst."]
+    """A markdown table of rows; 'failed': instances the method gave no pose for (each is a miss in AR)."""
+    head = ["Method", *(c for _, c in COLS), "matches (pred / true)", "ms / inst.", "failed"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         m = "–" if r.pred_matches is None else f"{r.pred_matches:.1f} / {r.true_inliers:.1f}"
         name = r.method if r.error is None else f"{r.method} (failed: {r.error})"
-        cells = [name, *(fmt(r.overall.get(k)) for k, _ in COLS), m, fmt(r.ms_per_instance, 0)]
+        failed = "–" if r.error is not None else str(r.failures)
+        cells = [name, *(fmt(r.overall.get(k)) for k, _ in COLS), m, fmt(r.ms_per_instance, 0), failed]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+READING = re.compile(r"<!-- reading(?: commit=(\S+) mode=(\S+))? -->\n(.*?)<!-- /reading -->", re.S)
+STALE = "> **Stale:**"
+
+
+def reading(previous: str | None, stamp: str, mode: str) -> str:
+    """The hand-written reading of ``previous`` (a BENCHMARKS.md) for a new report of commit ``stamp`` and
+    ``mode``: kept as written when it is stamped with both, else headed by a line saying it is stale (its
+    figures are another run's). A reading is stamped by ``python -m bench.report --stamp FILE`` once it is
+    written for that file's run."""
+    m = READING.search(previous or "")
+    if m is None:
+        return "<!-- reading -->\n_(no reading yet)_\n<!-- /reading -->"
+    commit_, mode_, body = m.group(1), m.group(2), m.group(3)
+    body = "\n".join(line for line in body.splitlines() if not line.startswith(STALE)).strip("\n")
+    head = f"<!-- reading commit={commit_} mode={mode_} -->" if commit_ else "<!-- reading -->"
+    if (commit_, mode_) != (stamp, mode):
+        written = f"commit `{commit_}`, mode `{mode_}`" if commit_ else "a run it does not name"
+        body = (
+            f"{STALE} written for {written}; this report is commit `{stamp}`, mode `{mode}`. Its figures "
+            "are not this run's: check them against the tables below, then rewrite it and stamp it "
+            "(`python -m bench.report --stamp BENCHMARKS.md`).\n\n" + body
+        )
+    return f"{head}\n{body}\n<!-- /reading -->"
+
+
+def stamp_reading(path: Path) -> None:
+    """Mark the reading of report ``path`` as written for its own run (the commit and mode of its JSON)."""
+    figures = json.loads(path.with_suffix(".json").read_text())
+    text = path.read_text()
+    m = READING.search(text)
+    if m is None:
+        raise SystemExit(f"{path}: no <!-- reading --> block to stamp")
+    body = "\n".join(line for line in m.group(3).splitlines() if not line.startswith(STALE)).strip("\n")
+    block = f"<!-- reading commit={figures['commit']} mode={figures['mode']} -->\n{body}\n<!-- /reading -->"
+    with atomic_write(path) as f:
+        f.write(text[: m.start()] + block + text[m.end() :])
 
 
 def machine() -> str:
@@ -83,6 +129,15 @@ def _main_steps_text(mode: Mode) -> str:
     return text
 
 
+def _init_steps(origin: dict) -> str:
+    """A fine-tune's start: its init checkpoint's step, and of how many its init run trained when known."""
+    try:
+        trained = json.loads((Path(origin["checkpoint"]).parent / "summary.json").read_text())["step"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return str(origin["step"])
+    return f"{origin['step']} (of {trained})" if trained != origin["step"] else str(trained)
+
+
 def write_report(
     path: Path,
     cmd: str,
@@ -99,13 +154,7 @@ def write_report(
     extras, speed = run_sections(chosen)
     total = time.perf_counter() - started  # the whole run, these sections included
     stamp = commit()  # once, before this report makes the tree dirty
-    reading = "<!-- reading -->\n_(no reading yet)_\n<!-- /reading -->"
-    if path.is_file():
-        text = path.read_text()
-        if "<!-- reading -->" in text and "<!-- /reading -->" in text:
-            reading = text[
-                text.index("<!-- reading -->") : text.index("<!-- /reading -->") + len("<!-- /reading -->")
-            ]
+    kept = reading(path.read_text() if path.is_file() else None, stamp, mode.name)
     parts = [
         "# Benchmarks",
         "",
@@ -123,7 +172,7 @@ def write_report(
         "",
         "## Reading",
         "",
-        reading,
+        kept,
         "",
         "## Targets",
         "",
@@ -165,8 +214,10 @@ def write_report(
         f"All networks: preset `{mode.preset}`, same cache, same seed; `dcp-mn` and `dcp-bn` trained "
         f"{_main_steps_text(mode)}, the others {_steps_text(mode.iterations, mode)} steps, "
         "two at a time with one thread each (so wall time includes sharing the 2 cores). A row given with "
-        "`--checkpoint` shows its own run's summary; a fine-tune (`train --init`) shows its init's steps "
-        "+ its own, and its own wall and CPU time.",
+        "`--checkpoint` shows its own run's summary; a fine-tune (`train --init`) shows the step of the "
+        "checkpoint it started from (its init run's best, of the steps that run trained) + its own, and its "
+        "own wall and CPU time (CPU: the training process's user + system time, known for runs this bench "
+        "trained).",
         "",
         "| Network | steps | wall (min) | CPU (min) | samples/s (wall) | "
         "best validation (step: median rot. error, < 10°) |",
@@ -182,7 +233,7 @@ def write_report(
         wall = s.get("run_wall_seconds") or s.get("wall_seconds", s.get("wall_s"))  # a resumed run: all of it
         cpu = s.get("cpu_s")
         origin = s.get("init")  # a fine-tune: steps of its init + its own (wall and CPU: its own)
-        step = f"{origin['step']} + {s.get('step', '–')}" if origin else s.get("step", "–")
+        step = f"{_init_steps(origin)} + {s.get('step', '–')}" if origin else s.get("step", "–")
         parts.append(
             f"| {name} | {step} | {fmt(wall / 60 if wall else None, 1)} | "
             f"{fmt(cpu / 60 if cpu else None, 1)} | {fmt(s.get('samples_per_s'), 1)} | {best} |"
@@ -213,3 +264,11 @@ def write_report(
         path.with_suffix(".json"),
         {"commit": stamp, "mode": mode.name, "tables": figures, "tables_with_symmetries": symmetric},
     )
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description="Stamp a report's reading as written for its own run.")
+    ap.add_argument("--stamp", type=Path, required=True, metavar="BENCHMARKS.md")
+    stamp_reading(ap.parse_args().stamp)

@@ -3,6 +3,7 @@ when a finished run has the same configuration, the main pair then fine-tuned wh
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
@@ -12,6 +13,7 @@ import time
 from pathlib import Path
 
 from bench.modes import Mode, Network, log, steps
+from posereg.fsutil import write_json
 
 
 def _run_dir(work: Path, net: Network, stage: int) -> Path:
@@ -69,6 +71,27 @@ def _same_config(run: Path, net: Network, mode: Mode, seed: int, cache: Path, st
     return have == json.loads(json.dumps(want.to_dict())) and data is not None and data == _cache_data(cache)
 
 
+BENCH_RECORD = "bench-train.json"  # beside a run the bench trained: its process's CPU and wall seconds
+
+
+def _reap(proc: subprocess.Popen) -> float | None:
+    """A finished child's CPU seconds (user + system, its own), its exit code set; None while it runs."""
+    pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+    if pid == 0:
+        return None
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return usage.ru_utime + usage.ru_stime
+
+
+def _summary(run: Path) -> dict:
+    """The trainer's summary.json of ``run`` with the bench's record of its process (cpu_s, wall_s)."""
+    out = {}
+    for name in ("summary.json", BENCH_RECORD):
+        with contextlib.suppress(OSError, ValueError):
+            out.update(json.loads((run / name).read_text()))
+    return out
+
+
 def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, seed: int, parallel: int):
     """Train (or reuse) ``nets``, ``parallel`` at a time (one thread each), each main network then fine-tuned
     when the mode says so; → {name: (best.pt of its last stage, that stage's summary)}."""
@@ -83,12 +106,12 @@ def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, see
         else:
             out[net.name] = (_run_dir(work, net, stage) / "best.pt", summary)
 
-    def finish(net: Network, stage: int, proc: subprocess.Popen, t0: float) -> None:
+    def finish(net: Network, stage: int, proc: subprocess.Popen, t0: float, cpu_s: float) -> None:
         run = _run_dir(work, net, stage)
-        if proc.wait() != 0 or not (run / "best.pt").is_file():
+        if proc.returncode != 0 or not (run / "best.pt").is_file():
             raise SystemExit(f"training {run.name} failed (exit {proc.returncode}); see {run}/train.log")
-        summary = json.loads((run / "summary.json").read_text()) if (run / "summary.json").is_file() else {}
-        summary.setdefault("wall_s", time.perf_counter() - t0)
+        write_json(run / BENCH_RECORD, {"cpu_s": cpu_s, "wall_s": time.perf_counter() - t0})
+        summary = _summary(run)
         log(f"  {run.name} trained in {(time.perf_counter() - t0) / 60:.1f} min")
         done(net, stage, summary)
 
@@ -98,7 +121,7 @@ def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, see
             run = _run_dir(work, net, stage)
             if (run / "best.pt").is_file() and (run / "summary.json").is_file():
                 if _same_config(run, net, mode, seed, cache, stage):
-                    done(net, stage, json.loads((run / "summary.json").read_text()))
+                    done(net, stage, _summary(run))
                     continue
                 stale = run.with_name(f"{run.name}.stale")
                 shutil.rmtree(stale, ignore_errors=True)
@@ -117,8 +140,10 @@ def train_networks(nets: list[Network], cache: Path, work: Path, mode: Mode, see
             )
             running.append((net, stage, proc, time.perf_counter()))
         for item in list(running):
-            if item[2].poll() is not None:
+            cpu_s = _reap(item[2])
+            if cpu_s is not None:
                 running.remove(item)
-                finish(*item)
-        time.sleep(1.0)
+                finish(*item, cpu_s)
+        if running:
+            time.sleep(1.0)
     return out
