@@ -53,12 +53,14 @@ def shade(
     normals (H, W, 3) (either winding: each is turned towards its viewing ray rays (H, W, 3)); rng None:
     no sensor noise. Pixels without a surface should carry their background's albedo and a zero normal
     (ambient light only)."""
-    n = np.asarray(normals, np.float64)  # (H, W, 3)
+    n = np.asarray(normals, np.float32)  # (H, W, 3)
     facing = np.where(np.einsum("hwc,hwc->hw", n, rays) > 0, -1.0, 1.0)  # (H, W): towards the camera
-    cos = np.clip(np.einsum("hwc,c->hw", n, lighting.light) * facing, 0.0, None)  # (H, W)
+    cos = np.clip(np.einsum("hwc,c->hw", n, lighting.light.astype(np.float32)) * facing, 0.0, None)  # (H, W)
     light = lighting.ambient + (1.0 - lighting.ambient) * cos  # (H, W)
-    linear = np.clip(albedo, 0.0, 1.0) ** GAMMA * (light * lighting.gain)[..., None] * lighting.white_balance
-    out = np.clip(linear, 0.0, None) ** (1.0 / GAMMA)  # (H, W, 3)
+    # (albedo^γ · light · gain · wb)^(1/γ) = albedo · (light · gain)^(1/γ) · wb^(1/γ): one power per pixel
+    scale = ((light * lighting.gain) ** (1.0 / GAMMA)).astype(np.float32)  # (H, W)
+    wb = (lighting.white_balance ** (1.0 / GAMMA)).astype(np.float32)  # (3,)
+    out = np.clip(np.asarray(albedo, np.float32), 0.0, 1.0) * scale[..., None] * wb  # (H, W, 3)
     if rng is not None:
-        out = out + rng.normal(0.0, lighting.noise, out.shape)
-    return np.clip(np.round(out * 255.0), 0, 255).astype(np.uint8)
+        out += lighting.noise * rng.standard_normal(out.shape, dtype=np.float32)
+    return np.clip(np.rint(out * 255.0), 0, 255).astype(np.uint8)

@@ -384,21 +384,24 @@ def _colour_image(
     """
     depth, label, normals = cast  # (H, W), (H, W), (H, W, 3)
     rays = renderer.rays  # (H, W, 3)
-    albedo = np.empty((*label.shape, 3))
-    albedo[:] = rng.uniform(0.2, 0.5)  # the background, a grey wall far away
+    H, W = label.shape
+    albedo = np.full((H * W, 3), rng.uniform(0.2, 0.5), np.float32)  # background: a grey wall
+    flat_rays, flat_depth = rays.reshape(-1, 3), depth.ravel()  # (H·W, 3), (H·W,)
+    order = np.argsort(label.ravel(), kind="stable")  # (H·W,) pixels grouped by what they see
+    ends = np.searchsorted(label.ravel()[order], np.arange(-1, len(placed)), side="right")  # (L + 1,)
     for g, (sc, look, (R, t)) in enumerate(zip(surfaces, hits, poses[: len(surfaces)], strict=True)):
-        sel = label == g  # (H, W)
-        if sel.any():
-            d = rays[sel].astype(np.float64) @ R  # (P, 3) ray directions in the model frame
+        px = order[ends[g] : ends[g + 1]]  # (P,) the pixels of mesh g
+        if len(px):
+            d = flat_rays[px].astype(np.float64) @ R  # (P, 3) ray directions in the model frame
             o = np.broadcast_to(-(R.T @ t), d.shape)  # (P, 3) the camera centre there
-            prim, uv = look.hit(o, d, o + depth[sel, None] * d)  # (P,), (P, 2)
-            albedo[sel] = sc.at(prim, np.column_stack([1.0 - uv.sum(1), uv]))
+            prim, uv = look.hit(o, d, o + flat_depth[px, None] * d)  # (P,), (P, 2)
+            albedo[px] = sc.at(prim, np.column_stack([1.0 - uv.sum(1), uv]))
     R_w2c, t_w2c = camera
-    sel = label == len(placed) - 1  # the table
-    world = (rays[sel] * depth[sel, None] - t_w2c) @ R_w2c  # (P, 3)
-    albedo[sel] = table_texture(rng)(world[:, :2])
-    n = np.where((label >= 0)[..., None], normals, 0.0)  # (H, W, 3); misses get ambient light only
-    return shade(albedo, n, rays, sample_lighting(rng, R_w2c), rng)
+    px = order[ends[len(placed) - 1] : ends[len(placed)]]  # the table
+    world = (flat_rays[px] * flat_depth[px, None] - t_w2c) @ R_w2c  # (P, 3)
+    albedo[px] = table_texture(rng)(world[:, :2])
+    n = np.where((label >= 0)[..., None], normals, np.float32(0.0))  # (H, W, 3); misses: ambient only
+    return shade(albedo.reshape(H, W, 3), n, rays, sample_lighting(rng, R_w2c), rng)
 
 
 def _write_rgb(path: Path, rgb: np.ndarray) -> None:
