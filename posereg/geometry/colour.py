@@ -124,6 +124,23 @@ def colours_at(
     return colour.at(face, bary)
 
 
+CHROMA_EPS = 0.05  # added to r + g + b before dividing: near-black pixels carry no reliable chromaticity
+
+
+def chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """RGB (..., 3) in [0, 1] → chromaticity (..., 3): each channel over r + g + b (+ CHROMA_EPS).
+
+    Shading, exposure and the light's brightness scale the three channels alike, which this divides out;
+    what is left is the print's hue. A scanned albedo keeps the scanner's shading baked in, so matching raw
+    colour would match lighting (a bright top face) as much as print.
+
+    >>> chromaticity(np.array([0.2, 0.1, 0.1])).round(3).tolist()
+    [0.444, 0.222, 0.222]
+    """
+    rgb = np.asarray(rgb)
+    return rgb / (rgb.sum(-1, keepdims=True) + CHROMA_EPS)
+
+
 def colour_correlation(
     model: np.ndarray, image: np.ndarray, weights: np.ndarray, std_floor: float = 0.1
 ) -> np.ndarray:
@@ -133,8 +150,7 @@ def colour_correlation(
 
     A gain and offset per channel cancel, so the model's albedo may be darker and of another white balance
     than the camera's image. A channel the model barely varies in is shrunk towards 0 (its std floored at
-    ``std_floor``, [0, 1] units): a one-colour object, whose scan shading is all it varies by, gives little
-    evidence either way.
+    ``std_floor``): a one-colour object gives little evidence either way.
 
     >>> m = np.random.default_rng(0).random((50, 3))
     >>> float(colour_correlation(m, (0.5 * m + 0.1)[None], np.ones((1, 50)))[0]) > 0.99

@@ -37,7 +37,7 @@ class VerifyConfig:
     colour_weight: float = 0.5  # weight of (1 − colour correlation) / 2 against the truncated mean distance
     colour_blur_px: float = 1.5  # the image is blurred by this (Gaussian σ) before it is compared
     colour_inset_px: float = 1.0  # only mask pixels this far inside its border are compared
-    colour_std_floor: float = 0.1  # a model colour channel varying less (std, [0, 1]) weighs less: no print
+    colour_std_floor: float = 0.1  # a model chromaticity channel varying less (std) weighs less: no print
     colour_turned: int = 1  # the best-ranked picks whose turns (methods/turns.py) are tried
     colour_turn_margin: float = 0.1  # a turn must beat its pick by this in colour correlation
     colour_axis_step_deg: float = 30.0  # turns about a continuous axis tried in this step …

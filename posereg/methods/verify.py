@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posereg.geometry.colour import colour_correlation
+from posereg.geometry.colour import chromaticity, colour_correlation
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
@@ -290,9 +290,10 @@ class ColourMatch:
     Depth cannot tell a box from its 180° flip or a can from a turn about its axis; their prints can. Each
     visible camera-facing sample that lands on the mask at least ``inset_px`` inside its border (colour and
     depth edges disagree by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few
-    pixels off still matches its print), by :func:`~posereg.geometry.colour.colour_correlation`: gain and
-    offset per channel cancel, so a model's albedo matches the camera's exposure and white balance; a
-    channel the model's visible part varies less in than ``std_floor`` weighs less (no print to match).
+    pixels off still matches its print), in :func:`~posereg.geometry.colour.chromaticity` (shading and
+    exposure divide out) by :func:`~posereg.geometry.colour.colour_correlation` (a gain and offset per
+    channel, the white balance, cancel); a channel the model's visible part varies less in than
+    ``std_floor`` weighs less (no print to match). Measurements: docs/EXPERIMENTS.md, session 18.
     """
 
     def __init__(
@@ -303,7 +304,8 @@ class ColourMatch:
         self.silhouette = silhouette
         img = np.asarray(rgb)[..., :3]
         img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)  # (H, W, 3)
-        self.image = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
+        img = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
+        self.image = chromaticity(img).astype(np.float32)  # (H, W, 3)
         self.inset_px = float(inset_px)
         self.std_floor = float(std_floor)
 
@@ -318,4 +320,4 @@ class ColourMatch:
         _, seen, off, (cu, cv) = sil.project(samples, normals, poses)  # (H, S) …
         on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
         image = self.image[cv + sil.v0, cu + sil.u0]  # (H, S, 3): on the mask, the crop pixel is exact
-        return colour_correlation(colours, image, on.astype(np.float64), self.std_floor)
+        return colour_correlation(chromaticity(colours), image, on.astype(np.float64), self.std_floor)
