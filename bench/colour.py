@@ -8,7 +8,8 @@ apart only by colour, lit with exposure and white balance drawn per image), ``yc
 instances (per-vertex albedo models), ``lmo`` the shared LM-O frame (vertex-coloured models). A set whose
 folder is absent is reported as not run. Each (set, method) runs depth-only and with colour in alternating
 rounds; the rows of every round must be equal (determinism), and the time is the wall time of the whole
-export per instance (clouds, batched registration, writing), the median ratio over the rounds.
+export per instance (clouds, batched registration, writing), the median ratio over the rounds after the
+first (which pays the per-model preparation that the disk cache keeps for every later call).
 ``--colour-icp`` adds the measured alternative refinement, Open3D's coloured ICP after the +icp pick
 (bench/colour_icp.py).
 """
@@ -133,10 +134,12 @@ def bench_pair(s: BenchSet, name: str, rounds: int, folder: Path) -> dict:
         csv = folder / f"{name.replace('+', '-')}_{'rgbd' if colour else 'depth'}.csv"
         label = f"{name} {'rgb-d' if colour else 'depth'}"
         scores[colour] = evaluate(read_results(csv), BopDataset(s.root), s.split, method=label)
-    ratios = [c / d for c, d in zip(walls[True], walls[False], strict=True)]
+    # the first round pays the per-model preparation the disk cache then keeps: timed only when alone
+    timed = slice(1, None) if rounds > 1 else slice(None)
+    ratios = [c / d for c, d in zip(walls[True][timed], walls[False][timed], strict=True)]
     return {
         "scores": scores,
-        "wall_ms": {c: 1000 * statistics.median(v) for c, v in walls.items()},
+        "wall_ms": {c: 1000 * statistics.median(v[timed]) for c, v in walls.items()},
         "ratio": statistics.median(ratios),
         "rows": n_rows,
     }
@@ -168,7 +171,8 @@ def report(results: dict[str, dict[str, dict]], sets: list[BenchSet], notes: lis
         f"Written by `python -m bench.colour` at commit {stamp}{dirty}, {rounds} alternating round(s). AR "
         "with its 95 % interval over images; Δ = RGB-D − depth-only, paired over the same images and "
         "target clouds (ahead / behind when the interval excludes 0). Time: wall time of the whole export "
-        "per instance, median over rounds of the RGB-D / depth-only ratio.",
+        "per instance, median over the rounds after the first (the first pays the per-model preparation the "
+        "disk cache keeps) of the RGB-D / depth-only ratio.",
         "",
         "| set | method | n | depth-only AR | RGB-D AR | Δ (paired) | verdict | ms depth | ms RGB-D | ratio "
         "|",
@@ -218,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=None, help="default: OUT with .json")
     ap.add_argument("--sets", default=",".join(SETS))
     ap.add_argument("--methods", default="dcp-mn+icp,icp24+icp")
-    ap.add_argument("--rounds", type=int, default=2)
+    ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--work", type=Path, default=Path("work/colour"))
     ap.add_argument("--colour-icp", action="store_true", help="also the coloured-ICP refinement row")
     args = ap.parse_args(argv)

@@ -450,6 +450,18 @@ def export_dataset(
         )
 
 
+def recorded_colour(out_csv: str | Path) -> bool | None:
+    """Whether the run that wrote a results CSV matched colour, as its sidecar records; None if unknown (no
+    sidecar: another tool's CSV, or one written before colour was recorded)."""
+    side = sidecar_path(out_csv)
+    try:
+        run = json.loads(side.read_text()).get("run", {}) if side.is_file() else {}
+    except (OSError, ValueError, AttributeError):
+        return None
+    value = run.get("colour") if isinstance(run, dict) else None
+    return value if isinstance(value, bool) else None
+
+
 def uses_colour(method: RegistrationMethod) -> bool:
     """Whether ``method`` reads a view's colour image: a verification (``+icp``) that weighs colour."""
     config = getattr(method, "config", None)

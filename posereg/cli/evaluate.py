@@ -167,10 +167,13 @@ def evaluate_cmd(
     if per_object:
         for s in all_scores:
             _print_wide(object_table(s))
-    for s in all_scores:
+    from posereg.pipeline import recorded_colour
+
+    for s, path in zip(all_scores, results, strict=True):
+        colour = {True: "RGB-D (colour matched)", False: "depth only", None: "colour not recorded"}
         console.print(
             f"{s.method}: {s.n_targets} targets, {s.n_evaluated} of {s.n_estimates} estimates scored, "
-            f"{s.seconds:.1f} s ({s.instances_per_second:.1f} instances/s)",
+            f"{s.seconds:.1f} s ({s.instances_per_second:.1f} instances/s), {colour[recorded_colour(path)]}",
             highlight=False,
         )
 

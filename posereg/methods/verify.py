@@ -302,12 +302,20 @@ class ColourMatch:
         import cv2
 
         self.silhouette = silhouette
-        img = np.asarray(rgb)[..., :3]
-        img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)  # (H, W, 3)
-        img = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
-        self.image = chromaticity(img).astype(np.float32)  # (H, W, 3)
         self.inset_px = float(inset_px)
         self.std_floor = float(std_floor)
+        if silhouette.empty:
+            return
+        g = int(np.ceil(4 * blur_px)) + 1  # the blur kernel's reach (OpenCV: 4σ): the crop grows by it
+        h, w = np.shape(rgb)[:2]
+        ch, cw = silhouette.off.shape
+        v0, u0 = max(silhouette.v0 - g, 0), max(silhouette.u0 - g, 0)
+        v1, u1 = min(silhouette.v0 + ch + g, h), min(silhouette.u0 + cw + g, w)
+        img = np.asarray(rgb)[v0:v1, u0:u1, :3]  # only the mask's crop is ever compared
+        img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)
+        img = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
+        dv, du = silhouette.v0 - v0, silhouette.u0 - u0
+        self.image = chromaticity(img[dv : dv + ch, du : du + cw]).astype(np.float32)  # (h', w', 3) the crop
 
     def correlation(
         self, samples: np.ndarray, normals: np.ndarray, colours: np.ndarray, poses: np.ndarray
@@ -319,5 +327,5 @@ class ColourMatch:
             return np.zeros(len(poses))
         _, seen, off, (cu, cv) = sil.project(samples, normals, poses)  # (H, S) …
         on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
-        image = self.image[cv + sil.v0, cu + sil.u0]  # (H, S, 3): on the mask, the crop pixel is exact
+        image = self.image[cv, cu]  # (H, S, 3): on the mask, the crop pixel is exact
         return colour_correlation(chromaticity(colours), image, on.astype(np.float64), self.std_floor)
