@@ -4,11 +4,12 @@ The reference below shares no code with ``posereg.metrics``: it rasterises the e
 z-buffer (perspective-correct barycentric depth at integer pixel centres), converts depth to distance with
 K⁻¹, applies the VSD / MSSD / MSPD / ADD(-S) definitions of Hodaň et al. (BOP 2019) literally, and averages
 recall over the BOP19 thresholds for single-instance targets. It is slow (tens of seconds), so its output is
-stored in ``tests/golden/lmo_real_errors.json``; regenerate it with
+stored in ``tests/golden/lmo_real_errors.json`` (its ``made`` entry says how); regenerate it with
 
     .venv/bin/python tests/test_metrics_golden.py --regenerate
 
-The test scores the same deterministic estimate sets with :func:`posereg.metrics.evaluate` and compares.
+The test scores the same deterministic estimate sets with :func:`posereg.metrics.evaluate` and compares; one
+entry is made again by the reference on every run. On generated data: test_metrics_reference_synth.py.
 """
 
 from __future__ import annotations
@@ -164,13 +165,23 @@ def ref_vsd(d_est, d_gt, d_test, K, delta, diameter) -> list[float]:
     return [float(((diff >= tau).sum() + union.sum() - inter.sum()) / union.sum()) for tau in TAUS]
 
 
-def ref_syms(info: dict) -> list[tuple[np.ndarray, np.ndarray]]:
-    out = [(np.eye(3), np.zeros(3))]
+def ref_syms(info: dict, max_step: float = 0.01) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(R, t) of every symmetry as BOP builds them: the identity and the discrete ones, each composed with
+    every rotation of a continuous axis in ceil(π / max_step) equal turns (the continuous one last)."""
+    disc = [(np.eye(3), np.zeros(3))]
     for s in info.get("symmetries_discrete", []):
         S = np.asarray(s, float).reshape(4, 4)
-        out.append((S[:3, :3], S[:3, 3]))
-    assert not info.get("symmetries_continuous"), "LM-O has no continuous symmetries"
-    return out
+        disc.append((S[:3, :3], S[:3, 3]))
+    cont = []
+    for c in info.get("symmetries_continuous", []):
+        offset = np.asarray(c.get("offset", [0.0, 0.0, 0.0]), float)
+        n = math.ceil(math.pi / max_step)
+        for k in range(n):
+            R = _rodrigues(c["axis"], 2 * math.pi * k / n)
+            cont.append((R, offset - R @ offset))
+    if not cont:
+        return disc
+    return [(Rc @ Rd, Rc @ td + tc) for Rd, td in disc for Rc, tc in cont]
 
 
 def ref_errors(est, gt, verts, info, K) -> dict:
@@ -186,7 +197,7 @@ def ref_errors(est, gt, verts, info, K) -> dict:
         mssd = min(mssd, max(np.linalg.norm(pe - pg, axis=1)))
         mspd = min(mspd, max(np.linalg.norm(proj(pe) - proj(pg), axis=1)))
     pg = verts @ Rg.T + tg
-    if info.get("symmetries_discrete"):  # ADD-S: closest point
+    if info.get("symmetries_discrete") or info.get("symmetries_continuous"):  # ADD-S: closest point
         add = float(np.mean([np.min(np.linalg.norm(pe - q, axis=1)) for q in pg]))
     else:
         add = float(np.mean(np.linalg.norm(pe - pg, axis=1)))
@@ -239,15 +250,28 @@ def _load_frame():
     return K, depth, gt, info
 
 
-def regenerate() -> dict:
+MADE = {
+    "command": "python tests/test_metrics_golden.py --regenerate",
+    "reference": "tests/test_metrics_golden.py: numpy z-buffer and the BOP 2019 formulas, no posereg code",
+    "data": "../shared/data/lmo-real/lmo, test scene 2 image 3, models_eval; estimate_sets() seeded 2022",
+}
+
+
+def regenerate(levels: tuple[str, ...] = tuple(LEVELS), obj_ids: tuple[int, ...] | None = None) -> dict:
+    """The golden file's content from the reference: every level (scores only when all objects are in)."""
     K, depth, gt, info = _load_frame()
     H, W = depth.shape
-    meshes = {g["obj_id"]: read_ply(LMO / "models_eval" / f"obj_{g['obj_id']:06d}.ply") for g in gt}
-    gt_depth = {g["obj_id"]: ref_render(*meshes[g["obj_id"]], g["R"], g["t"], K, W, H) for g in gt}
-    out = {"scene_id": SCENE, "im_id": IM, "levels": {}}
-    for level, ests in estimate_sets(gt).items():
+    chosen = [g for g in gt if obj_ids is None or g["obj_id"] in obj_ids]
+    meshes = {g["obj_id"]: read_ply(LMO / "models_eval" / f"obj_{g['obj_id']:06d}.ply") for g in chosen}
+    gt_depth = {g["obj_id"]: ref_render(*meshes[g["obj_id"]], g["R"], g["t"], K, W, H) for g in chosen}
+    out = {"made": MADE, "scene_id": SCENE, "im_id": IM, "levels": {}}
+    for level, ests in estimate_sets(gt).items():  # every level drawn, so each keeps its perturbations
+        if level not in levels:
+            continue
         errs = []
         for e, g in zip(ests, gt, strict=True):
+            if g not in chosen:
+                continue
             V, F = meshes[g["obj_id"]]
             r = ref_errors(e, g, V, info[g["obj_id"]], K)
             r["vsd"] = ref_vsd(
@@ -261,7 +285,9 @@ def regenerate() -> dict:
             r["obj_id"] = g["obj_id"]
             errs.append(r)
         diam = {o: v["diameter"] for o, v in info.items()}
-        out["levels"][level] = {"errors": errs, "scores": ref_scores(errs, diam, W)}
+        out["levels"][level] = {"errors": errs}
+        if obj_ids is None:
+            out["levels"][level]["scores"] = ref_scores(errs, diam, W)
     return out
 
 
@@ -312,6 +338,18 @@ def test_reference_rasteriser_agrees_with_ray_casting():
     assert np.count_nonzero(ref) == pytest.approx(np.count_nonzero(crop.depth), abs=2)
     both = (ref[v0:v1, u0:u1] > 0) & (crop.depth > 0)
     assert np.abs(ref[v0:v1, u0:u1][both] - crop.depth[both]).max() < 1e-2
+
+
+@needs_lmo
+def test_the_golden_file_is_what_the_reference_makes():
+    """One object of one level made again by the reference (the whole file: ``--regenerate``, ~20 s)."""
+    golden = json.loads(GOLDEN.read_text())
+    assert golden["made"] == MADE
+    part = regenerate(levels=("medium",), obj_ids=(6,))["levels"]["medium"]["errors"]
+    stored = [e for e in golden["levels"]["medium"]["errors"] if e["obj_id"] == 6]
+    assert len(part) == len(stored) == 1
+    for k, v in stored[0].items():
+        assert part[0][k] == pytest.approx(v, rel=1e-9, abs=1e-12), k
 
 
 def test_golden_scores_are_what_the_levels_promise():
