@@ -152,6 +152,9 @@ def train(
     norm: str = typer.Option(None, "--norm", help="mn | batch (ablation: plain BatchNorm)."),
     matcher: str = typer.Option(None, "--matcher", help="sinkhorn | softmax (ablation)."),
     loss: str = typer.Option(None, "--loss", help="nll | svd (ablation: DCP's SVD loss)."),
+    inputs: str = typer.Option(
+        None, "--inputs", help="xyz | xyzrgb (ablation: DCP-MN also reads colour; rendered pairs only)."
+    ),
     iterations: int = typer.Option(None, "--iterations", help="Override the preset's step count."),
     batch_size: int = typer.Option(
         None, "--batch-size", help="Override the preset's batch size (per process)."
@@ -200,6 +203,7 @@ def train(
         norm=norm,
         matcher=matcher,
         loss=loss,
+        inputs=inputs,
         iterations=iterations,
         batch_size=batch_size,
         lr=lr,

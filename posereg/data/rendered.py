@@ -7,6 +7,10 @@ its ``n_target`` points need, the sensor noise, a misaligned visible mask, then 
 cloud and GT assignment: reproducible per (seed, step), independent of ``--workers``, resumable. The relative
 rotation is limited by turning the *source* (the target keeps its real camera view): source' = A x with
 A = Δᵀ R, so the pair's GT rotation is Δ, |Δ| ≤ the curriculum's angle. Rendering in mm, items in metres.
+``colour=True`` (an "xyzrgb" network's data) adds source_rgb (M, 3), the model's albedo at the source points
+(procedural objects painted by :mod:`posereg.synth.paint`), and target_rgb (N, 3), the crop's lit RGB
+(:func:`posereg.synth.writer.scene_rgb`) at each target point's pixel, in [0, 1]. Colour draws come from
+generators of their own (``[seed, stream, g, _COLOUR_STREAM]``), so every other draw is the same either way.
 """
 
 from __future__ import annotations
@@ -22,13 +26,15 @@ from torch.utils.data import Dataset
 from posereg.data.augment import RotationSchedule
 from posereg.data.pairs import with_assignment
 from posereg.errors import PoseregError
-from posereg.geometry.clouds import CloudParams, draw, source_pool, target_cloud
-from posereg.geometry.render import DepthRenderer
+from posereg.geometry.clouds import CloudParams, draw, pixel_colours, source_pool, target_cloud
+from posereg.geometry.colour import SurfaceColour, colours_at
+from posereg.geometry.render import DepthRenderer, MeshHits
 from posereg.geometry.transforms import random_rotation
 from posereg.metrics.symmetry import symmetry_transforms
 from posereg.synth.noise import SensorNoise, apply_sensor_noise, misalign_mask
 from posereg.synth.objects import OBJECT_KINDS, make_object, object_diameters
-from posereg.synth.writer import Model, sample_scene
+from posereg.synth.paint import paint_mesh
+from posereg.synth.writer import Model, model_colour, sample_scene, scene_rgb
 from posereg.units import M_PER_MM
 
 _OBJECT_STREAM = 104_729  # seeds procedural object i: default_rng([seed, _OBJECT_STREAM, i])
@@ -36,6 +42,12 @@ _VAL_STREAM = 2  # the held-out pairs' stream (training uses stream 1)
 _FULL_IMAGE = (640, 480)  # the virtual sensor's image; the crop is cut from it
 SYMMETRY_CANDIDATES = 24  # K when models carry symmetries: 2 × 12 covers a can with a flip
 _TURNS_PER_AXIS = 12  # a continuous symmetry's candidates: the prediction is ≤ 15° from one of them
+_PAINT_STREAM = 0xC1  # paints procedural object i: default_rng([seed, _OBJECT_STREAM, i, _PAINT_STREAM])
+_COLOUR_STREAM = 0xC2  # item g's colour draws (lighting, distractors' paint, flat albedo)
+# a painted procedural object's vertices: a 128-px crop resolves no finer pattern, and painting to the
+# generator's 20 000 costs ~0.27 s an object against ~0.04 s (measured: docs/EXPERIMENTS.md, session 18)
+_PAINT_VERTICES = 5000
+_FLAT_ALBEDO = np.full(3, 0.6)  # a colour-free model's albedo in a colour render: it shows shading alone
 
 
 @dataclass(frozen=True)
@@ -98,6 +110,14 @@ def _procedural(seed: int, i: int) -> tuple[Model, np.ndarray]:
     return model, source_pool(V, F, rng)
 
 
+@functools.lru_cache(maxsize=2048)
+def _painted(seed: int, i: int) -> Model:
+    """Procedural object ``i`` of a run with its painted copy (what an "xyzrgb" run renders in colour)."""
+    model, _ = _procedural(seed, i)
+    rng = np.random.default_rng([seed, _OBJECT_STREAM, i, _PAINT_STREAM])
+    return replace(model, painted=paint_mesh(model.vertices, model.faces, rng, _PAINT_VERTICES))
+
+
 class RenderedPairs(Dataset):
     """Pairs (source (M,3), target (N,3), R, t, assignment) in metres, rendered when asked for.
 
@@ -118,6 +138,7 @@ class RenderedPairs(Dataset):
         samples_per_step: int = 1,
         length: int = 1,
         held_out: bool = False,
+        colour: bool = False,
     ):
         if spec.n_procedural < 1 and not models:
             raise PoseregError("no objects to render training pairs from")
@@ -129,6 +150,10 @@ class RenderedPairs(Dataset):
         self.samples_per_step = max(1, int(samples_per_step))
         self.length = int(length)
         self.held_out = held_out
+        self.colour = bool(colour)
+        # id(model) → (model, its colour render's input), and → the colours of its source pool (P, 3)
+        self._colours: dict[int, tuple[Model, tuple[SurfaceColour, MeshHits]]] = {}
+        self._pool_rgb: dict[int, np.ndarray] = {}
         self.params = CloudParams(n_source=self.n_source, n_target=self.n_target)
         self._pools: dict[int, np.ndarray] = {}
         self._held: dict[int, dict[str, torch.Tensor]] = {}  # the held-out set is rendered once
@@ -147,15 +172,43 @@ class RenderedPairs(Dataset):
             return self.models[j], self._pools[j]
         n = max(s.n_procedural, 1)
         i = int(rng.integers(n)) + (n if self.held_out else 0)
+        if self.colour:
+            return _painted(self.seed, i), _procedural(self.seed, i)[1]
         return _procedural(self.seed, i)
 
     def _neighbour(self, rng: np.random.Generator) -> Model:
         return self._object(rng)[0]
 
+    def _colour_of(self, model: Model) -> tuple[SurfaceColour, MeshHits]:
+        """The model's albedo and the mesh it lies on (:func:`model_colour`; made once per model)."""
+        hit = self._colours.get(id(model))
+        if hit is None:
+            hit = self._colours[id(model)] = (model, model_colour(model, _FLAT_ALBEDO))
+        return hit[1]
+
+    def _pool_colours(self, model: Model, pool: np.ndarray) -> np.ndarray:
+        """The model's albedo (P, 3) in [0, 1] at its source pool's points (P, 3), zeros without colour of
+        its own; once per model (``_colours`` keeps it alive, so its id is not reused)."""
+        if id(model) not in self._pool_rgb:
+            surface, _ = self._colour_of(model)
+            mesh = model.painted if model.painted is not None else model
+            own = model.painted is not None or model.colour is not None
+            rgb = colours_at(mesh.vertices, mesh.faces, surface, pool) if own else np.zeros((len(pool), 3))
+            self._pool_rgb[id(model)] = rgb  # (P, 3)
+        return self._pool_rgb[id(model)]
+
     def render_target(
         self, model: Model, rng: np.random.Generator
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         """One view of ``model`` in clutter → (target (N, 3) mm, R, t mm model→camera); None: unusable."""
+        view = self._render(model, rng, None)
+        return None if view is None else view[:3]
+
+    def _render(
+        self, model: Model, rng: np.random.Generator, crng: np.random.Generator | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None] | None:
+        """:meth:`render_target`, and with a colour generator ``crng`` the crop's lit RGB at each target
+        point (N, 3) in [0, 1] (None without); ``rng`` draws the same either way."""
         s = self.spec
         neighbours = [self._neighbour(rng) for _ in range(int(rng.integers(1, 3)))]
         scene_models = [model, *neighbours]
@@ -207,7 +260,14 @@ class RenderedPairs(Dataset):
             target = target_cloud(measured, shown, Kc, float(model.info["diameter"]), rng, self.params)
         except PoseregError:
             return None
-        return target, R, t
+        if crng is None:
+            return target, R, t, None
+        objects = [self._colour_of(m) for m in scene_models]
+        base = crng.uniform(0.3, 0.9, size=(len(distractors), 3))  # (D, 3) the distractors' albedo
+        rgb = scene_rgb(
+            renderer, (depth, label, normals), placed, poses, objects, base, (R_w2c, t_w2c), crng
+        )  # (h, w, 3) uint8
+        return target, R, t, pixel_colours(target, Kc, rgb)
 
     def __getitem__(self, g: int) -> dict[str, torch.Tensor]:
         if self.held_out and g in self._held:
@@ -220,15 +280,21 @@ class RenderedPairs(Dataset):
     def _make(self, g: int) -> dict[str, torch.Tensor]:
         stream = _VAL_STREAM if self.held_out else 1
         rng = np.random.default_rng([self.seed, stream, int(g)])
+        crng = np.random.default_rng([self.seed, stream, int(g), _COLOUR_STREAM]) if self.colour else None
         for _ in range(64):
             model, pool = self._object(rng)
-            view = self.render_target(model, rng)
+            view = self._render(model, rng, crng)
             if view is not None:
                 break
         else:
             raise PoseregError("64 renders in a row gave no usable view; check the models' units (mm)")
-        target, R, t = view
-        source = draw(pool, self.n_source, rng).astype(np.float64)  # (M, 3) model frame, mm
+        target, R, t, target_rgb = view
+        if target_rgb is None:
+            source = draw(pool, self.n_source, rng).astype(np.float64)  # (M, 3) model frame, mm
+            source_rgb = None
+        else:  # the same draw, of the pool's points with their colours: (M, 6)
+            both = draw(np.hstack([pool, self._pool_colours(model, pool)]), self.n_source, rng)
+            source, source_rgb = both[:, :3].astype(np.float64), both[:, 3:]  # (M, 3) mm, (M, 3)
         max_deg = self.schedule.end if self.held_out else self.schedule.at(g // self.samples_per_step)
         delta = random_rotation(rng, max_deg) if max_deg < 180.0 else random_rotation(rng)
         A = delta.T @ R  # source' = A x, so that target ≈ Δ source' + t
@@ -240,6 +306,9 @@ class RenderedPairs(Dataset):
             "diameter": torch.tensor(float(model.info["diameter"]) * M_PER_MM, dtype=torch.float32),
             "row": torch.tensor(int(model.obj_id), dtype=torch.long),
         }
+        if source_rgb is not None and target_rgb is not None:
+            item["source_rgb"] = torch.from_numpy(source_rgb.astype(np.float32))  # (M, 3) in [0, 1]
+            item["target_rgb"] = torch.from_numpy(target_rgb.astype(np.float32))  # (N, 3) in [0, 1]
         k = self.spec.symmetry_candidates
         if k < 1:
             return with_assignment(item, self.assign_ratio, rng)

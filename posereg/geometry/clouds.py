@@ -34,6 +34,18 @@ def backproject(depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray) -> np.nda
     return np.stack([x, y, z], axis=1)
 
 
+def pixel_colours(points: np.ndarray, K: np.ndarray, rgb: np.ndarray) -> np.ndarray:
+    """The colour (P, 3) in [0, 1] of the pixel each camera-frame point (P, 3) projects into under K (3, 3),
+    in the image rgb (H, W, 3) (uint8, or floats in [0, 1]); points off the image take the nearest border."""
+    p = np.asarray(points, np.float64)
+    uv = p[:, :2] / np.maximum(p[:, 2:3], 1e-9) * K[[0, 1], [0, 1]] + K[:2, 2]  # (P, 2)
+    h, w = rgb.shape[:2]
+    col = np.clip(np.rint(uv[:, 0]), 0, w - 1).astype(np.int64)
+    row = np.clip(np.rint(uv[:, 1]), 0, h - 1).astype(np.int64)
+    c = rgb[row, col, :3].astype(np.float64)  # (P, 3)
+    return c / 255.0 if rgb.dtype == np.uint8 else c
+
+
 def voxel_downsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Open3D voxel-grid downsampling (one averaged point per occupied voxel)."""
     if len(points) == 0:

@@ -144,6 +144,9 @@ class RegistrationMethod(ABC):
     # how many of its ranked candidates ``+icp`` verifies unless told (methods/refine.py): PPF's first 24
     # pose clusters; learned methods and ``icp --hypotheses 24`` set their own
     default_candidates: int = 24
+    # whether the method itself reads a view's colour image (an "xyzrgb" network: methods/learned.py), so
+    # that a caller hands it the image even where no verification weighs colour
+    reads_colour: bool = False
 
     @abstractmethod
     def register(

@@ -7,7 +7,8 @@ target points within ``assign_ratio × diameter`` of the moved source; ties: con
 placed behind the target centroid, so refinement still verifies a start the network moved away.
 ``refine_passes``: the best pose goes through the network again from its own pose; the fittest is kept.
 ``init`` replaces the hypotheses by its rotation. ``threads``: 1 on busy cores; ``precision`` 'auto': bf16
-where the CPU has native units."""
+where the CPU has native units. An "xyzrgb" network also sees the model's colours at its source points and
+the view's image at each target point's pixel (zeros: a model without colour, a view without an image)."""
 
 from __future__ import annotations
 
@@ -25,7 +26,8 @@ import torch
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
-from posereg.geometry.clouds import CloudParams, source_cloud
+from posereg.geometry.clouds import CloudParams, pixel_colours, source_cloud
+from posereg.geometry.colour import SurfaceColour, colours_at
 from posereg.methods.base import (
     RegistrationMethod,
     RegistrationResult,
@@ -89,6 +91,8 @@ class _Pair(NamedTuple):
     target_index: np.ndarray  # (N,) their indices into the caller's target
     tau_m: float  # the fitness's match distance
     rotations: np.ndarray  # (H, 3, 3) the rotation hypotheses, or the init's rotation (1, 3, 3)
+    source_rgb: np.ndarray | None = None  # (M, 3) in [0, 1], an "xyzrgb" network's source colours
+    target_rgb: np.ndarray | None = None  # (N, 3) in [0, 1], and its target colours
 
 
 class Hypothesis(NamedTuple):
@@ -123,6 +127,7 @@ class LearnedMethod(RegistrationMethod):
             keep_freed_memory()
         self.model, self.config, info = load_checkpoint(checkpoint, self.device)
         self.name = self.config.model
+        self.reads_colour = self.config.inputs == "xyzrgb"
         self.precision = resolve_precision(precision, self.device)
         set_inference_precision(self.model, self.precision)
         if hypotheses is None:  # a network trained on a limited range covers SO(3) through the 24 hypotheses
@@ -142,6 +147,9 @@ class LearnedMethod(RegistrationMethod):
         self.assign_ratio = float(info.get("train_config", {}).get("assign_ratio", ASSIGN_RATIO))
         self.unturned_deg = verify.unturned_deg  # a pose turned less from its hypothesis is not a candidate
         self._sources: dict[tuple[int, bytes], np.ndarray] = {}
+        # "xyzrgb" only: (M, 3) per (obj_id, mesh digest, colour digest), and id(colour) → (colour, digest)
+        self._source_rgb: dict[tuple[int, bytes, str | None], np.ndarray] = {}
+        self._colour_digests: dict[int, tuple[SurfaceColour, str]] = {}
         self._keys: dict[int, tuple[ObjectModel, tuple[int, bytes]]] = {}  # id(model) → (model, key)
 
     def _source_key(self, model: ObjectModel) -> tuple[int, bytes]:
@@ -168,6 +176,22 @@ class LearnedMethod(RegistrationMethod):
             self._sources[key] = source_cloud(model.vertices, model.faces, rng, params)
         return self._sources[key]
 
+    def source_colours(self, model: ObjectModel) -> np.ndarray:
+        """The model's colours (M, 3) in [0, 1] at its source cloud's points, zeros without colour; once per
+        mesh and colour (the same mesh may come with and without its colour)."""
+        colour = model.colour
+        if colour is not None and id(colour) not in self._colour_digests:  # the entry keeps colour alive
+            self._colour_digests[id(colour)] = (colour, colour.digest())
+        key = (*self._source_key(model), None if colour is None else self._colour_digests[id(colour)][1])
+        if key not in self._source_rgb:
+            source = self.source_for(model)  # (M, 3) mm
+            self._source_rgb[key] = (
+                np.zeros_like(source, np.float64)
+                if model.colour is None
+                else colours_at(model.vertices, model.faces, model.colour, source)
+            )
+        return self._source_rgb[key]
+
     def _target_indices(self, n_points: int) -> np.ndarray:
         """Which of the target's points the network sees (N of them; with replacement only when short).
 
@@ -188,7 +212,7 @@ class LearnedMethod(RegistrationMethod):
         init: np.ndarray | None = None,
         view: View | None = None,
     ) -> RegistrationResult:
-        return self.register_batch([model], [target], [init])[0]
+        return self.register_batch([model], [target], [init], [view])[0]
 
     def register_batch(
         self,
@@ -197,9 +221,12 @@ class LearnedMethod(RegistrationMethod):
         inits: Sequence[np.ndarray | None] | None = None,
         views: Sequence[View | None] | None = None,
     ) -> list[RegistrationResult]:
-        """The network sees the clouds only; ``views`` are accepted for the uniform interface."""
+        """The network sees the clouds, and an "xyzrgb" network also the views' images (when given)."""
         inits = list(inits) if inits is not None else [None] * len(models)
-        pairs = [self._pair(m, y, init) for m, y, init in zip(models, targets, inits, strict=True)]
+        views = list(views) if views is not None else [None] * len(models)
+        pairs = [
+            self._pair(m, y, init, v) for m, y, init, v in zip(models, targets, inits, views, strict=True)
+        ]
         hypotheses, net_time = self._run_network(pairs)
         ranked = [sorted(h, key=lambda h: (h.fitness, h.confidence), reverse=True) for h in hypotheses]
         best, refine_time = self._refine(pairs, [r[0] for r in ranked])
@@ -222,11 +249,22 @@ class LearnedMethod(RegistrationMethod):
             best = [c if c.fitness >= b.fitness else b for c, b in zip(current, best, strict=True)]
         return best, seconds
 
-    def _pair(self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None) -> _Pair:
+    def _pair(
+        self, model: ObjectModel, target: np.ndarray, init: np.ndarray | None, view: View | None = None
+    ) -> _Pair:
         """What the network sees of one (model, target) pair, and the rotations it starts from."""
         y = np.asarray(target, dtype=np.float64)
         idx = self._target_indices(len(y))
+        colours = {}
+        if self.config.inputs == "xyzrgb":
+            seen = y[idx]  # (N, 3) mm, camera frame
+            no_image = view is None or view.rgb is None
+            colours = {
+                "source_rgb": self.source_colours(model),
+                "target_rgb": np.zeros_like(seen) if no_image else pixel_colours(seen, view.K, view.rgb),
+            }
         return _Pair(
+            **colours,
             source_m=self.source_for(model).astype(np.float64) * M_PER_MM,
             target_m=y[idx] * M_PER_MM,
             target_index=idx,
@@ -269,9 +307,14 @@ class LearnedMethod(RegistrationMethod):
         Y = torch.tensor(np.stack([p.target_m for p in pairs]), dtype=dt, device=dev)  # (P, N, 3)
         tau = torch.tensor([p.tau_m for p in pairs], dtype=dt, device=dev).repeat_interleave(H)  # (P·H,)
         Xg = X.repeat_interleave(H, dim=0) @ G.transpose(1, 2)  # (P·H, M, 3) source under each hypothesis
+        colours: dict[str, torch.Tensor] = {}
+        if pairs[0].source_rgb is not None:  # an "xyzrgb" network: colours do not turn with the hypothesis
+            Cx = torch.tensor(np.stack([p.source_rgb for p in pairs]), dtype=dt, device=dev)  # (P, M, 3)
+            Cy = torch.tensor(np.stack([p.target_rgb for p in pairs]), dtype=dt, device=dev)  # (P, N, 3)
+            colours = {"source_rgb": Cx.repeat_interleave(H, dim=0), "target_rgb": Cy}  # (P·H, M, 3), shared
         t0 = time.perf_counter()
         with torch.inference_mode(), torch_threads(self.threads):
-            pred = self.model.predict(Xg, Y)  # Y shared by each pair's H hypotheses
+            pred = self.model.predict(Xg, Y, **colours)  # Y (and its colours) shared by a pair's H hypotheses
             seconds = time.perf_counter() - t0
             fit = fitness(Xg, repeat_shared(Y, P * H), pred.R, pred.t, tau).cpu().numpy()  # (P·H,)
         R = (pred.R @ G).cpu().double().numpy()  # (P·H, 3, 3) pose of the unrotated source

@@ -13,6 +13,7 @@ MODEL_TYPES = ("dcp-mn", "idam-mn", "idam-fpfh")
 IDAM_TYPES = ("idam-mn", "idam-fpfh")  # posereg.models.idam
 NORMS = ("mn", "batch")
 MATCHERS = ("sinkhorn", "softmax")
+INPUTS = ("xyz", "xyzrgb")
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,9 @@ class ModelConfig:
     matcher: str = (
         "sinkhorn"  # "sinkhorn": log-domain Sinkhorn with bins; "softmax": column softmax (ablation)
     )
+    # "xyz": coordinates only; "xyzrgb": DGCNN's first layer also reads each point's colour, normalised per
+    # cloud (ablation, DCP-MN only; colour-free models and image-less targets read zeros: models/dgcnn.py)
+    inputs: str = "xyz"
     bin_alpha: float = 0.01  # constant score of the outlier bins (official code; paper: 1.0)
     sinkhorn_lambda: float = 0.5  # scores are divided by λ before Sinkhorn
     sinkhorn_iters: int = 50
@@ -46,6 +50,10 @@ class ModelConfig:
             raise PoseregError(f"unknown norm {self.norm!r} (choose from {', '.join(NORMS)})")
         if self.matcher not in MATCHERS:
             raise PoseregError(f"unknown matcher {self.matcher!r} (choose from {', '.join(MATCHERS)})")
+        if self.inputs not in INPUTS:
+            raise PoseregError(f"unknown inputs {self.inputs!r} (choose from {', '.join(INPUTS)})")
+        if self.inputs != "xyz" and self.model != "dcp-mn":
+            raise PoseregError(f"inputs {self.inputs!r} are for dcp-mn only, not {self.model!r}")
         if self.emb_dims % self.heads:
             raise PoseregError(f"emb_dims {self.emb_dims} is not divisible by heads {self.heads}")
         if self.iters < 1 or min(self.fpfh_radius_normal, self.fpfh_radius_feature) <= 0:

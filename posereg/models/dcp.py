@@ -2,6 +2,7 @@
 
 Inputs are in metres: source (B, M, 3) in the model frame, target (B, N, 3) in the camera frame. MN makes the
 network invariant to where each cloud sits and to their common scale, so neither is centred beforehand.
+Per-point colours (B, ·, 3) in [0, 1] are optional arguments, read only by an ``inputs="xyzrgb"`` network.
 """
 
 from __future__ import annotations
@@ -60,31 +61,51 @@ class DCPNet(nn.Module):
         self.extractor = DGCNN(config)
         self.transformer = Transformer(config)
 
-    def scores(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    def scores(
+        self,
+        source: torch.Tensor,
+        target: torch.Tensor,
+        source_rgb: torch.Tensor | None = None,
+        target_rgb: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         """source (B, M, 3), target (B, N, 3) → S_ij = ⟨f_x^i, f_y^j⟩ / √d: (B, M, N).
 
-        At inference target may be (B/H, N, 3), shared by H consecutive sources (:class:`DGCNN`)."""
-        fx, fy = self.extractor(source, target)  # (B, d, M), (B, d, N)
+        At inference target may be (B/H, N, 3), shared by H consecutive sources (:class:`DGCNN`); the colours
+        (shaped like their clouds) likewise."""
+        fx, fy = self.extractor(source, target, source_rgb, target_rgb)  # (B, d, M), (B, d, N)
         dtype = self.transformer.final_norm.weight.dtype  # bfloat16 on capable CPUs: precision.py
         fx, fy = self.transformer(fx.to(dtype), fy.to(dtype))  # (B, d, M), (B, d, N)
         fx, fy = fx.to(source.dtype), fy.to(source.dtype)
         return fx.transpose(1, 2) @ fy / math.sqrt(fx.shape[1])  # (B, M, N)
 
-    def forward(self, source: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """source (B, M, 3), target (B, N, 3) metres → log assignment log P̄ (B, M+1, N+1)."""
-        s = self.scores(source, target)  # (B, M, N)
+    def forward(
+        self,
+        source: torch.Tensor,
+        target: torch.Tensor,
+        source_rgb: torch.Tensor | None = None,
+        target_rgb: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """source (B, M, 3), target (B, N, 3) metres (colours (B, M, 3), (B, N, 3) or None) → log assignment
+        log P̄ (B, M+1, N+1)."""
+        s = self.scores(source, target, source_rgb, target_rgb)  # (B, M, N)
         c = self.config
         if c.matcher == "sinkhorn":
             return log_sinkhorn(s, c.bin_alpha, c.sinkhorn_lambda, c.sinkhorn_iters)
         return log_softmax_matcher(s, c.bin_alpha, c.sinkhorn_lambda)
 
     @torch.no_grad()
-    def predict(self, source: torch.Tensor, target: torch.Tensor) -> Prediction:
+    def predict(
+        self,
+        source: torch.Tensor,
+        target: torch.Tensor,
+        source_rgb: torch.Tensor | None = None,
+        target_rgb: torch.Tensor | None = None,
+    ) -> Prediction:
         """source (B, M, 3), target (B, N, 3) metres → pose of the source in the target frame (DESIGN §4).
 
         target may be (B/H, N, 3), shared by H consecutive sources (a pair's rotation hypotheses): the parts
-        of the network that see the target alone then run once for all H."""
-        log_p = self(source, target)  # (B, M+1, N+1)
+        of the network that see the target alone then run once for all H. Colours as in :meth:`forward`."""
+        log_p = self(source, target, source_rgb, target_rgb)  # (B, M+1, N+1)
         target = repeat_shared(target, len(source))  # (B, N, 3)
         src_idx, prob, keep = matches_from_log_assignment(log_p, self.config.match_threshold)
         R, t = pose_from_matches(source, target, src_idx, keep)

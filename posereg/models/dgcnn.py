@@ -4,6 +4,8 @@ Edge features [x_j − x_i, x_i] over the k nearest neighbours (computed once, o
 1×1 convs of growing width with a max over the neighbours after each, the per-layer outputs concatenated
 and projected to ``emb_dims``. Source and target run through the same weights together, because MN couples
 them: it is applied to the input coordinates and after every conv, before BatchNorm + ReLU.
+With ``inputs="xyzrgb"`` (an ablation) the first layer also reads each point's colour, normalised per cloud
+(:func:`colour_channels`); neighbourhoods and MN stay on the coordinates.
 """
 
 from __future__ import annotations
@@ -16,8 +18,25 @@ from torch import nn
 from posereg.geometry.transforms import kabsch
 from posereg.models.config import ModelConfig
 from posereg.models.matchnorm import EPS, match_norm
+from posereg.models.shared import repeat_shared
 
 CHUNK_ELEMS = 1 << 22  # gathered edge terms per inference chunk (16 MB of float32)
+COLOUR_STD_FLOOR = 0.05  # [0, 1] units: a channel that varies less over a cloud is not blown up to unit std
+
+
+def colour_channels(rgb: torch.Tensor | None, points: torch.Tensor) -> torch.Tensor:
+    """Per-point colours rgb (B, P, 3) in [0, 1] → (c − mean) / max(std, floor), per cloud and channel.
+
+    A per-image gain and offset per channel (exposure, white balance, albedo vs. lit colour) mostly cancel.
+    None (a model without colour, a target without an image) → zeros shaped like ``points`` (B, P, 3), what
+    an all-zero colour normalises to as well.
+    """
+    if rgb is None:
+        return torch.zeros_like(points[..., :3])
+    rgb = rgb.to(points.dtype)
+    mu = rgb.mean(dim=1, keepdim=True)  # (B, 1, 3)
+    std = rgb.std(dim=1, correction=0, keepdim=True)  # (B, 1, 3)
+    return (rgb - mu) / std.clamp_min(COLOUR_STD_FLOOR)
 
 
 def knn(x: torch.Tensor, k: int) -> torch.Tensor:
@@ -198,14 +217,17 @@ def make_norm(kind: str, channels: int, dim: int) -> nn.Module:
 
 
 class DGCNN(nn.Module):
-    """Shared-weight DGCNN over a source and a target cloud: (B, M, 3), (B, N, 3) → (B, d, M), (B, d, N)."""
+    """Shared-weight DGCNN over a source and a target cloud: (B, M, 3), (B, N, 3) → (B, d, M), (B, d, N).
+
+    ``config.inputs`` "xyzrgb": 6 input channels, the coordinates and :func:`colour_channels`."""
 
     def __init__(self, config: ModelConfig):
         super().__init__()
         self.k = config.k
         self.use_mn = config.norm == "mn"
+        self.use_rgb = config.inputs == "xyzrgb"
         widths = config.widths
-        ins = (3, *widths[:-1])
+        ins = (6 if self.use_rgb else 3, *widths[:-1])
         self.convs = nn.ModuleList(EdgeConv(c, w) for c, w in zip(ins, widths, strict=True))
         self.norms = nn.ModuleList(make_norm(config.norm, w, 2) for w in widths)
         self.proj = nn.Conv1d(sum(widths), config.emb_dims, 1, bias=False)
@@ -219,14 +241,26 @@ class DGCNN(nn.Module):
             fx, fy = match_norm(fx, fy)
         return F.relu(norm(fx)), None if fy is None else F.relu(norm(fy))
 
-    def forward(self, source: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """source (B, M, 3), target (B, N, 3) → (B, d, M), (B, d, N).
+    def forward(
+        self,
+        source: torch.Tensor,
+        target: torch.Tensor,
+        source_rgb: torch.Tensor | None = None,
+        target_rgb: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """source (B, M, 3), target (B, N, 3) → (B, d, M), (B, d, N); colours source_rgb (B, M, 3) and
+        target_rgb (B, N, 3) in [0, 1] are read only by an "xyzrgb" network (None: zeros).
 
         At inference a target may be shared by H consecutive sources (a pair's rotation hypotheses): target
         (B/H, N, 3) → fy (B/H, d, N). Under MN with per-sample BatchNorm the source's scale β cancels in the
         target's features up to BatchNorm's ε (relative ~1e-4), so the target is run once, beside the first
-        of its H sources, and the other sources alone.
+        of its H sources, and the other sources alone. Not with colour: β scales the coordinates but not the
+        colour channels, so it no longer cancels; an "xyzrgb" target runs beside each of its sources.
         """
+        if self.use_rgb:  # (B, M, 6), (B, N, 6): coordinates, then normalised colour
+            source = torch.cat([source, colour_channels(source_rgb, source)], dim=-1)
+            target = torch.cat([target, colour_channels(target_rgb, target)], dim=-1)
+            target = repeat_shared(target, len(source))  # (B, N, 6)
         H = len(source) // len(target)
         if H * len(target) != len(source):
             raise ValueError(f"{len(target)} targets cannot be shared by {len(source)} sources")
@@ -266,16 +300,23 @@ class DGCNN(nn.Module):
     def _layers(
         self, source: torch.Tensor, target: torch.Tensor | None, workspace: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """(B, M, 3), (B, N, 3) → (B, d, M), (B, d, N); with a ``workspace``, the fused inference layers.
+        """(B, M, C), (B, N, C) → (B, d, M), (B, d, N); with a ``workspace``, the fused inference layers.
 
-        ``target`` None (inference only): the source's features alone.
+        C = 3 (coordinates) or 6 (coordinates, then normalised colour). ``target`` None (inference only):
+        the source's features alone.
         """
-        x = source.transpose(1, 2)  # (B, 3, M)
-        y = None if target is None else target.transpose(1, 2)  # (B, 3, N)
-        idx_x = knn(x, self.k)  # (B, M, k): neighbourhoods of the input
-        idx_y = None if y is None else knn(y, self.k)  # (B, N, k)
+        x = source.transpose(1, 2)  # (B, C, M)
+        y = None if target is None else target.transpose(1, 2)  # (B, C, N)
+        x3, y3 = x[:, :3], None if y is None else y[:, :3]  # (B, 3, M), (B, 3, N) the coordinates
+        idx_x = knn(x3, self.k)  # (B, M, k): neighbourhoods of the input
+        idx_y = None if y3 is None else knn(y3, self.k)  # (B, N, k)
         if self.use_mn:
-            x, y = match_norm(x, y)
+            x3, y3 = match_norm(x3, y3)
+        if self.use_rgb:  # the colour channels join the (normalised) coordinates
+            x = torch.cat([x3, x[:, 3:]], dim=1)  # (B, 6, M)
+            y = None if y is None or y3 is None else torch.cat([y3, y[:, 3:]], dim=1)  # (B, 6, N)
+        else:
+            x, y = x3, y3
         outs_x, outs_y = [], []
         for conv, norm in zip(self.convs, self.norms, strict=True):
             if workspace is not None:

@@ -38,7 +38,16 @@ from posereg.synth.noise import SensorNoise, apply_sensor_noise, incidence_angle
 from posereg.synth.objects import procedural_objects, symmetric_objects
 from posereg.synth.paint import ColourMesh, paint_mesh, table_texture
 
-__all__ = ["LM_K", "IMAGE_SIZE", "Model", "generate_dataset", "load_models", "make_models"]
+__all__ = [
+    "LM_K",
+    "IMAGE_SIZE",
+    "Model",
+    "generate_dataset",
+    "load_models",
+    "make_models",
+    "model_colour",
+    "scene_rgb",
+]
 
 LM_K = np.array([[572.4114, 0.0, 325.2611], [0.0, 573.57043, 242.04899], [0.0, 0.0, 1.0]])  # LM / LM-O camera
 IMAGE_SIZE = (640, 480)  # width, height
@@ -347,22 +356,53 @@ class _Colour:
 
     @staticmethod
     def of(models: Sequence[Model], colours: np.ndarray) -> _Colour:
-        """Painted copies first, then a model's own colour, else its flat albedo ``colours[k]`` (O, 3)."""
-        surfaces, hits = [], []
-        for m, flat in zip(models, colours, strict=True):
-            if m.painted is not None:
-                surfaces.append(m.painted.surface())
-                hits.append(MeshHits(m.painted.vertices, m.painted.faces))
-                continue
-            F = np.asarray(m.faces)
-            own = (
-                m.colour
-                if m.colour is not None
-                else SurfaceColour(corners=np.broadcast_to(flat, (len(F), 3, 3)))
-            )
-            surfaces.append(own)
-            hits.append(MeshHits(m.vertices, F))
-        return _Colour(surfaces, hits)
+        """Each model's :func:`model_colour`, with ``colours[k]`` (O, 3) as the flat albedo of the k-th."""
+        pairs = [model_colour(m, flat) for m, flat in zip(models, colours, strict=True)]
+        return _Colour([p[0] for p in pairs], [p[1] for p in pairs])
+
+
+def model_colour(model: Model, flat: np.ndarray) -> tuple[SurfaceColour, MeshHits]:
+    """A model's albedo and the mesh it lies on: its painted copy first, then its own colour, else the flat
+    albedo ``flat`` (3,) in [0, 1] on its faces."""
+    if model.painted is not None:
+        return model.painted.surface(), MeshHits(model.painted.vertices, model.painted.faces)
+    F = np.asarray(model.faces)
+    own = (
+        model.colour
+        if model.colour is not None
+        else SurfaceColour(corners=np.broadcast_to(flat, (len(F), 3, 3)))
+    )
+    return own, MeshHits(model.vertices, F)
+
+
+def scene_rgb(
+    renderer: DepthRenderer,
+    cast: tuple[np.ndarray, np.ndarray, np.ndarray],
+    placed: Sequence[_Placed],
+    poses: Sequence[tuple[np.ndarray, np.ndarray]],
+    objects: Sequence[tuple[SurfaceColour, MeshHits]],
+    base: np.ndarray,
+    camera: tuple[np.ndarray, np.ndarray],
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """The RGB image (H, W, 3) uint8 of a :func:`sample_scene` tabletop: ``objects`` (each object's
+    :func:`model_colour`), then its distractors painted from ``rng`` on their base albedo ``base`` (D, 3),
+    the table last (:func:`_colour_image` says the rest)."""
+    distractors = placed[len(objects) : len(placed) - 1]
+    painted = [  # coarser than the models: distractors are plain cartons and tins
+        paint_mesh(d.vertices, d.faces, rng, 2000, b, edge_rel=1 / 30)
+        for d, b in zip(distractors, base, strict=True)
+    ]
+    return _colour_image(
+        renderer,
+        cast,
+        placed,
+        poses,
+        [o[0] for o in objects] + [c.surface() for c in painted],
+        [o[1] for o in objects] + [MeshHits(c.vertices, c.faces) for c in painted],
+        camera,
+        rng,
+    )
 
 
 def _colour_image(
@@ -443,17 +483,13 @@ def _render_image(
         rgb = _shade(label, normals, K, albedo)
     else:
         col, crng = colour
-        painted = [  # coarser than the models: distractors are plain cartons and tins
-            paint_mesh(d.vertices, d.faces, crng, 2000, b, edge_rel=1 / 30)
-            for d, b in zip(distractors, base, strict=True)
-        ]
-        rgb = _colour_image(
+        rgb = scene_rgb(
             renderer,
             (depth, label, normals),
             placed,
             poses,
-            [col.surfaces[i] for i in chosen] + [c.surface() for c in painted],
-            [col.hits[i] for i in chosen] + [MeshHits(c.vertices, c.faces) for c in painted],
+            [(col.surfaces[i], col.hits[i]) for i in chosen],
+            base,
             (R_w2c, t_w2c),
             crng,
         )

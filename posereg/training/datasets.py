@@ -10,6 +10,7 @@ from posereg.data.augment import RotationSchedule
 from posereg.data.cache import PairCache
 from posereg.data.pairs import PairDataset
 from posereg.data.rendered import OnlineData, RenderedPairs
+from posereg.errors import PoseregError
 from posereg.training.presets import TrainConfig
 
 
@@ -27,12 +28,22 @@ def train_datasets(
 ) -> tuple[Dataset, Dataset]:
     """(training stream, fixed held-out set): cache rows split once, or pairs rendered on the fly."""
     mc = config.model
+    colour = mc.inputs == "xyzrgb"
     if isinstance(data, OnlineData):
         common = (data.models, mc.n_source, mc.n_target, config.assign_ratio, config.rotation, config.seed)
         train_ds = RenderedPairs(
-            *common, spec=data.spec, samples_per_step=per_step, length=config.iterations * per_step
+            *common,
+            spec=data.spec,
+            samples_per_step=per_step,
+            length=config.iterations * per_step,
+            colour=colour,
         )
-        return train_ds, RenderedPairs(*common, spec=data.spec, length=config.val_size, held_out=True)
+        val_ds = RenderedPairs(*common, spec=data.spec, length=config.val_size, held_out=True, colour=colour)
+        return train_ds, val_ds
+    if colour:
+        raise PoseregError(
+            "inputs 'xyzrgb' train on rendered pairs (--render/--online): a prepare cache holds no colour"
+        )
     train_rows, val_rows = split_rows(len(data), config.val_size, config.seed)
     train_ds = PairDataset(
         data,
@@ -60,7 +71,8 @@ def train_datasets(
 
 
 def check_dataset(check: PairCache, config: TrainConfig) -> PairDataset:
-    """Every row of a (real) check cache once, at the schedule's final angle: the curve on real data."""
+    """Every row of a (real) check cache once, at the schedule's final angle: the curve on real data (an
+    "xyzrgb" network sees zero colours there: a cache holds none)."""
     mc = config.model
     angle = RotationSchedule(config.rotation.end, config.rotation.end)
     return PairDataset(

@@ -156,6 +156,7 @@ def make_config(
     norm: str | None = None,
     matcher: str | None = None,
     loss: str | None = None,
+    inputs: str | None = None,
     iterations: int | None = None,
     batch_size: int | None = None,
     lr: float | None = None,
@@ -191,6 +192,7 @@ def make_config(
         model=model,
         norm=norm if norm is not None else base.model.norm,
         matcher=matcher if matcher is not None else base.model.matcher,
+        inputs=inputs if inputs is not None else base.model.inputs,
         **radii,
     )
     rotation = base.rotation

@@ -55,7 +55,8 @@ def compute_loss(model: nn.Module, batch: dict, config: TrainConfig) -> tuple[to
     if idam_training.is_idam(model):
         loss, out, _ = idam_training.compute_loss(model, batch)
         return loss, out
-    log_p = model(batch["source"], batch["target"])  # (B, M+1, N+1)
+    # colours (B, M, 3), (B, N, 3) where the data has them (rendered pairs of an "xyzrgb" run), else zeros
+    log_p = model(batch["source"], batch["target"], batch.get("source_rgb"), batch.get("target_rgb"))
     if config.loss == "nll":
         s2t, t2s = batch["src_to_tgt"], batch["tgt_to_src"]  # (B, M), (B, N)
         if "sym_src_to_tgt" in batch:  # a symmetric object: the equivalent GT closest to the prediction
