@@ -89,3 +89,17 @@ def test_export_missing_root_exit_2(tmp_path, capsys):
         main(["bop-export", "--root", str(missing), "--method", "icp", "--out", str(tmp_path / "r.csv")]) == 2
     )
     assert f"{missing}: dataset root not found" in capsys.readouterr().err
+
+
+def test_export_of_dcp_mn_without_a_checkpoint_runs_the_shipped_weights(tiny_root, tmp_path):
+    from posereg.pipeline import sidecar_path
+    from posereg.weights import shipped_checkpoint, shipped_info
+
+    if shipped_checkpoint("dcp-mn") is None:
+        pytest.skip("no weights ship in this checkout")
+    out = tmp_path / "x.csv"
+    assert main(["bop-export", "--root", str(tiny_root), "--method", "dcp-mn", "--out", str(out)]) == 0
+    assert len(read_results(out)) == N_ROWS
+    run = json.loads(sidecar_path(out).read_text())["run"]
+    assert run["method"] == "dcp-mn" and run["checkpoint_sha256"] == shipped_info("dcp-mn")["sha256"]
+    assert run["options"]["hypotheses"] in (None, 24)

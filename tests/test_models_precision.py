@@ -17,6 +17,16 @@ def test_fp32_leaves_the_model_alone():
     assert all(p.dtype == torch.float32 for p in net.parameters())
 
 
+def test_auto_precision_on_a_cpu_follows_its_bf16_units(monkeypatch):
+    from posereg.models import precision
+
+    here = "bf16" if precision.cpu_has_bf16() else "fp32"  # this machine's /proc/cpuinfo
+    assert resolve_precision("auto", torch.device("cpu")) == here
+    for native, want in ((True, "bf16"), (False, "fp32")):
+        monkeypatch.setattr(precision, "cpu_has_bf16", lambda native=native: native)
+        assert resolve_precision("auto", torch.device("cpu")) == want
+
+
 def test_resolve_precision():
     assert resolve_precision("fp32", torch.device("cpu")) == "fp32"
     assert resolve_precision("bf16", torch.device("cpu")) == "bf16"
