@@ -1,5 +1,7 @@
 """LearnedMethod: mm↔m edge, batched = one-by-one, hypothesis selection by fitness, checkpoint errors."""
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -239,3 +241,21 @@ def test_precision_option(ckpt, obj):
         LearnedMethod(ckpt, device="cpu", precision="half")
     with pytest.raises(PoseregError, match="threads"):
         LearnedMethod(ckpt, device="cpu", threads=0)
+
+
+def test_the_network_time_is_the_whole_register_batch(ckpt, obj, monkeypatch):
+    """Not model.predict alone: building the candidates (or anything else the call does) is counted too."""
+    lm = LearnedMethod(ckpt, device="cpu", hypotheses=24)
+    y = _target(obj, random_rotation(np.random.default_rng(9)), np.array([0, 0, 800.0]), seed=9)
+    slow = lm._candidates
+
+    def candidates(*a, **k):
+        time.sleep(0.1)
+        return slow(*a, **k)
+
+    monkeypatch.setattr(lm, "_candidates", candidates)
+    t0 = time.perf_counter()
+    a, b = lm.register_batch([obj, obj], [y, y])
+    wall = time.perf_counter() - t0
+    assert a.timings == b.timings and set(a.timings) == {"network"}
+    assert a.timings["network"] >= 0.1 and 2 * a.timings["network"] == pytest.approx(wall, rel=0.05)

@@ -221,20 +221,26 @@ class LearnedMethod(RegistrationMethod):
         inits: Sequence[np.ndarray | None] | None = None,
         views: Sequence[View | None] | None = None,
     ) -> list[RegistrationResult]:
-        """The network sees the clouds, and an "xyzrgb" network also the views' images (when given)."""
+        """The network sees the clouds, and an "xyzrgb" network also the views' images (when given). Each
+        result's ``network`` time is its share of this whole call (inputs, every pass, ranking, candidates),
+        not of the forward passes alone: what a caller waits for."""
+        t0 = time.perf_counter()
         inits = list(inits) if inits is not None else [None] * len(models)
         views = list(views) if views is not None else [None] * len(models)
         pairs = [
             self._pair(m, y, init, v) for m, y, init, v in zip(models, targets, inits, views, strict=True)
         ]
-        hypotheses, net_time = self._run_network(pairs)
+        hypotheses, _ = self._run_network(pairs)
         ranked = [sorted(h, key=lambda h: (h.fitness, h.confidence), reverse=True) for h in hypotheses]
-        best, refine_time = self._refine(pairs, [r[0] for r in ranked])
-        per_pair = (net_time + refine_time) / max(len(models), 1)
-        return [
-            self._result(pair, [b] + r if b is not r[0] else r, m, y, init, per_pair)
+        best, _ = self._refine(pairs, [r[0] for r in ranked])
+        out = [
+            self._result(pair, [b] + r if b is not r[0] else r, m, y, init, 0.0)
             for pair, b, r, m, y, init in zip(pairs, best, ranked, models, targets, inits, strict=True)
         ]
+        share = (time.perf_counter() - t0) / max(len(models), 1)
+        for r in out:
+            r.timings = {"network": share}
+        return out
 
     def _refine(self, pairs: Sequence[_Pair], best: list[Hypothesis]) -> tuple[list[Hypothesis], float]:
         """``refine_passes`` more passes of the network, each from the previous pass's pose (the residual is
