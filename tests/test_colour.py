@@ -298,3 +298,18 @@ def test_register_refuses_an_rgb_of_another_size(flipped_frame, tmp_path, capsys
     assert main([str(a) for a in args]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "small.png" in err[0] and "320x240" in err[0] and "Traceback" not in err[0]
+
+
+def test_bench_rows_pair_colour_on_and_off(tmp_path, monkeypatch):
+    """bench.colour's rows: the same method with the colour term on and off, and nothing else changed; a
+    real set that is not here is said, not dropped."""
+    import bench.colour as bc
+
+    on, off = bc.make("icp24+icp", True), bc.make("icp24+icp", False)
+    assert on.config.colour_weight > 0 and off.config.colour_weight == 0
+    assert replace(on.config, colour_weight=0.0) == off.config and on.name == off.name
+    monkeypatch.setattr(bc, "SHARED", tmp_path)
+    found, notes = bc.bench_sets(["ycbv", "lmo"], tmp_path)
+    assert found == [] and [n.split(" (")[0] for n in notes] == ["not run: ycbv", "not run: lmo"]
+    with pytest.raises(SystemExit, match="unknown set"):
+        bc.bench_sets(["nope"], tmp_path)
