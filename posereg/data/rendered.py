@@ -27,8 +27,8 @@ from posereg.data.augment import RotationSchedule
 from posereg.data.pairs import with_assignment
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams, draw, pixel_colours, source_pool, target_cloud
-from posereg.geometry.colour import SurfaceColour, colours_at
-from posereg.geometry.render import DepthRenderer, MeshHits
+from posereg.geometry.colour import colours_at
+from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import random_rotation
 from posereg.metrics.symmetry import symmetry_transforms
 from posereg.synth.noise import SensorNoise, apply_sensor_noise, misalign_mask
@@ -151,9 +151,7 @@ class RenderedPairs(Dataset):
         self.length = int(length)
         self.held_out = held_out
         self.colour = bool(colour)
-        # id(model) → (model, its colour render's input), and → the colours of its source pool (P, 3)
-        self._colours: dict[int, tuple[Model, tuple[SurfaceColour, MeshHits]]] = {}
-        self._pool_rgb: dict[int, np.ndarray] = {}
+        self._pool_rgb: dict[int, tuple[Model, np.ndarray]] = {}  # id → (model, its pool's colours (P, 3))
         self.params = CloudParams(n_source=self.n_source, n_target=self.n_target)
         self._pools: dict[int, np.ndarray] = {}
         self._held: dict[int, dict[str, torch.Tensor]] = {}  # the held-out set is rendered once
@@ -179,23 +177,18 @@ class RenderedPairs(Dataset):
     def _neighbour(self, rng: np.random.Generator) -> Model:
         return self._object(rng)[0]
 
-    def _colour_of(self, model: Model) -> tuple[SurfaceColour, MeshHits]:
-        """The model's albedo and the mesh it lies on (:func:`model_colour`; made once per model)."""
-        hit = self._colours.get(id(model))
-        if hit is None:
-            hit = self._colours[id(model)] = (model, model_colour(model, _FLAT_ALBEDO))
-        return hit[1]
-
     def _pool_colours(self, model: Model, pool: np.ndarray) -> np.ndarray:
         """The model's albedo (P, 3) in [0, 1] at its source pool's points (P, 3), zeros without colour of
-        its own; once per model (``_colours`` keeps it alive, so its id is not reused)."""
+        its own; once per model (kept with the model, so its id is not reused)."""
         if id(model) not in self._pool_rgb:
-            surface, _ = self._colour_of(model)
-            mesh = model.painted if model.painted is not None else model
-            own = model.painted is not None or model.colour is not None
-            rgb = colours_at(mesh.vertices, mesh.faces, surface, pool) if own else np.zeros((len(pool), 3))
-            self._pool_rgb[id(model)] = rgb  # (P, 3)
-        return self._pool_rgb[id(model)]
+            if model.painted is None and model.colour is None:
+                rgb = np.zeros((len(pool), 3))
+            else:
+                surface = model.painted.surface() if model.painted is not None else model.colour
+                mesh = model.painted if model.painted is not None else model
+                rgb = colours_at(mesh.vertices, mesh.faces, surface, pool)  # (P, 3)
+            self._pool_rgb[id(model)] = (model, rgb)
+        return self._pool_rgb[id(model)][1]
 
     def render_target(
         self, model: Model, rng: np.random.Generator
@@ -262,7 +255,8 @@ class RenderedPairs(Dataset):
             return None
         if crng is None:
             return target, R, t, None
-        objects = [self._colour_of(m) for m in scene_models]
+        # built per view: Open3D crashes with ~1000 ray-casting scenes alive (one per model, were they kept)
+        objects = [model_colour(m, _FLAT_ALBEDO) for m in scene_models]
         base = crng.uniform(0.3, 0.9, size=(len(distractors), 3))  # (D, 3) the distractors' albedo
         rgb = scene_rgb(
             renderer, (depth, label, normals), placed, poses, objects, base, (R_w2c, t_w2c), crng
