@@ -184,8 +184,8 @@ def report(results: dict[str, dict[str, dict]], sets: list[BenchSet], notes: lis
             iv_d, iv_c = ar_interval(d), ar_interval(c)
             diff = ar_difference(c, d)
             lines.append(
-                f"| {s.name} | {name} | {d.n_targets} | {iv_d.value:.3f} {iv_d.signed(True)} | "
-                f"{iv_c.value:.3f} {iv_c.signed(True)} | {diff.signed()} | {diff.verdict} | "
+                f"| {s.name} | {name} | {d.n_targets} | {iv_d} | "
+                f"{iv_c} | {diff.signed()} | {diff.verdict} | "
                 f"{r['wall_ms'][False]:.0f} | {r['wall_ms'][True]:.0f} | {r['ratio']:.2f}× |"
             )
     lines += ["", *notes, ""] if notes else [""]

@@ -189,21 +189,21 @@ class Refined(RegistrationMethod):
         rank_pts: np.ndarray,
     ) -> tuple[np.ndarray, list]:
         """The coarse poses (H', 4, 4) and new picks once the best picks' turns are in: each turn (of
-        ``colour_turned`` picks, :mod:`posereg.methods.turns`) aligned coarsely, kept only when its colour
-        correlation beats the pick it turns by ``colour_turn_margin`` (a turn that only depth noise or a
-        print repeated on both sides favours stays out), then all ranked again."""
+        ``colour_turned`` picks, :mod:`posereg.methods.turns`) kept only when its colour correlation beats
+        the pick it turns by ``colour_turn_margin`` (a turn that only depth noise or a print repeated on both
+        sides favours stays out), the kept aligned coarsely, then all ranked again."""
         cfg = self.config
         match, colours = colour
         turns, _ = self._turns(model, samples[0])  # (K, 4, 4) model frame
         src = aligned[picks[: cfg.colour_turned]]  # (n, 4, 4)
         turned = (src[:, None] @ turns[None]).reshape(-1, 4, 4)  # (n·K, 4, 4)
-        turned = align_batch(near, normals, sub, turned, cfg.coarse_distances_mm, cfg.coarse_iterations)
         r_src = match.correlation(*samples, colours, src)  # (n,)
         r_turned = match.correlation(*samples, colours, turned).reshape(len(src), len(turns))  # (n, K)
         better = (r_turned >= r_src[:, None] + cfg.colour_turn_margin).reshape(-1)  # (n·K,)
         if not better.any():
             return aligned, picks
-        pool = np.concatenate([aligned[picks], turned[better]])  # (keep + kept turns, 4, 4)
+        kept = align_batch(near, normals, sub, turned[better], cfg.coarse_distances_mm, cfg.coarse_iterations)
+        pool = np.concatenate([aligned[picks], kept])  # (keep + kept turns, 4, 4)
         order = np.argsort(cost(rank_pts, pool), kind="stable")
         return pool, [order[i] for i in self._distinct(pool[order], model)][: cfg.keep]
 
