@@ -313,3 +313,27 @@ def test_bench_rows_pair_colour_on_and_off(tmp_path, monkeypatch):
     assert found == [] and [n.split(" (")[0] for n in notes] == ["not run: ycbv", "not run: lmo"]
     with pytest.raises(SystemExit, match="unknown set"):
         bc.bench_sets(["nope"], tmp_path)
+
+
+@pytest.mark.parametrize("colour", [True, False])
+def test_prepare_synth_colour_options(tmp_path, colour):
+    """``prepare synth``: painted models by default (--no-colour: none), plus N shape-symmetric objects."""
+    from posereg.cli import main
+
+    out = tmp_path / "synth"
+    args = [
+        "prepare",
+        "synth",
+        "--out",
+        out,
+        "--scenes",
+        "1",
+        "--images-per-scene",
+        "1",
+        "--symmetric-objects",
+        "1",
+    ]
+    assert main([str(a) for a in args + ([] if colour else ["--no-colour"])]) == 0
+    plys = sorted((out / "models").glob("obj_*.ply"))
+    assert len(plys) == 6  # the 5 procedural objects and one symmetric one
+    assert all((io.read_model(p, 1).colour is not None) == colour for p in plys)

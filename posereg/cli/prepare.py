@@ -31,6 +31,8 @@ _GENERATOR_ONLY = (
     "--table-top",
     "--visibility",
     "--objects",
+    "--no-colour",
+    "--symmetric-objects",
 )
 _CACHE_ONLY = ("--split", "--workers", "--n-source", "--n-target", "--voxel", "--max-images")
 
@@ -174,6 +176,17 @@ def prepare(
     objects: str | None = typer.Option(
         None, "--objects", help="synth with --models: only these obj_ids (1,2,…)"
     ),
+    colour: bool = typer.Option(
+        True,
+        "--colour/--no-colour",
+        help="synth: painted models and a lit RGB with exposure and white balance (--no-colour: one flat "
+        "colour per object, colourless PLYs; depth, masks and GT are the same bytes either way)",
+    ),
+    symmetric_objects: int | None = typer.Option(
+        None,
+        "--symmetric-objects",
+        help="synth: N more objects, boxes and cans symmetric in shape, told apart only by their print",
+    ),
 ) -> None:
     """Build the (source, target, GT pose) sample cache of one split; or make the synthetic dataset."""
     from posereg.bop.dataset import PRESETS
@@ -192,12 +205,28 @@ def prepare(
                 "prepare synth needs --out DIR (to write the dataset) or --root (to build a cache)"
             )
         check_output_dir(out, "--out")
-        scene_opts = {"table_top": table_top, **_scene_options(visibility, objects, models)}
+        if symmetric_objects is not None and (symmetric_objects < 0 or models is not None):
+            raise PoseregError(
+                "--symmetric-objects must be >= 0, and applies to procedural objects (no --models)"
+            )
+        scene_opts = {"table_top": table_top, "colour": colour, **_scene_options(visibility, objects, models)}
+        if symmetric_objects:
+            scene_opts["symmetric_objects"] = symmetric_objects
         _generate(out, models, scenes, images_per_scene, seed, overwrite, scene_opts)
         return
     if root is None:
         root = default_root(dataset)
-    synth_opts = (models, scenes, images_per_scene, overwrite or None, table_top or None, visibility, objects)
+    synth_opts = (
+        models,
+        scenes,
+        images_per_scene,
+        overwrite or None,
+        table_top or None,
+        visibility,
+        objects,
+        None if colour else False,
+        symmetric_objects,
+    )
     given = [n for n, v in zip(_GENERATOR_ONLY, synth_opts, strict=True) if v is not None]
     if given:
         only = _listing(given, "only apply", "only applies")
