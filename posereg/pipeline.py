@@ -424,6 +424,8 @@ def export_dataset(
     if index is not None:
         provenance = {**(provenance or {}), "detections": index.digest, "min_score": min_score}
     colour = colour and uses_colour(method) and _has_colour(dataset, split)
+    if colour:
+        _check_colour(dataset, split, targets)
     provenance = {**(provenance or {}), "colour": colour}
     run = _run_identity(dataset, split, method, params, seed, provenance)
     with file_lock(lock_path(out_csv), out_csv):
@@ -472,6 +474,16 @@ def _has_colour(dataset: BopDataset, split: str) -> bool:
     """Whether any scene of the split has an rgb/ or gray/ folder (then images are read with the depth)."""
     d = dataset.split_dir(split)
     return any((s / k).is_dir() for s in d.iterdir() if s.is_dir() for k in ("rgb", "gray"))
+
+
+def _check_colour(dataset: BopDataset, split: str, targets: list[Target]) -> None:
+    """The first target image's colour file is in its depth frame (same size), checked before any work: a
+    split whose rgb/ is of another camera is one line, not a failure per image."""
+    for t in targets[:1]:
+        rgb_path = dataset.colour_path(split, t.scene_id, t.im_id)
+        depth_path = dataset.image_path(split, t.scene_id, t.im_id, "depth")
+        if rgb_path is not None and depth_path.is_file():
+            io.read_colour(rgb_path, io.read_image(depth_path).shape[:2])
 
 
 def check_detections(index: DetectionIndex, dataset: BopDataset, split: str) -> None:

@@ -337,3 +337,32 @@ def test_prepare_synth_colour_options(tmp_path, colour):
     plys = sorted((out / "models").glob("obj_*.ply"))
     assert len(plys) == 6  # the 5 procedural objects and one symmetric one
     assert all((io.read_model(p, 1).colour is not None) == colour for p in plys)
+
+
+def test_bop_export_refuses_a_colour_image_of_another_camera(tmp_path, capsys):
+    """A split whose rgb/ is not in the depth frame: one line naming the file and exit 2 before any work;
+    with --no-colour the images are never read."""
+    from test_pipeline import write_tiny_bop
+
+    from posereg.cli import main
+    from posereg.viz import write_png
+
+    root = write_tiny_bop(tmp_path / "tiny")
+    for im in (0, 1, 3):
+        write_png(root / "test" / "000000" / "rgb" / f"{im:06d}.png", np.zeros((240, 320, 3), np.uint8))
+    args = [
+        "bop-export",
+        "--root",
+        root,
+        "--dataset",
+        "tiny",
+        "--method",
+        "icp+icp",
+        "--out",
+        tmp_path / "r.csv",
+    ]
+    assert main([str(a) for a in args]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "rgb/000000.png" in err[0] and "320x240" in err[0]
+    assert not (tmp_path / "r.csv").exists()
+    assert main([str(a) for a in [*args, "--no-colour"]]) == 0
