@@ -465,9 +465,10 @@ def recorded_colour(out_csv: str | Path) -> bool | None:
 
 
 def uses_colour(method: RegistrationMethod) -> bool:
-    """Whether ``method`` reads a view's colour image: a verification (``+icp``) that weighs colour."""
+    """Whether ``method`` reads a view's colour image: a verification (``+icp``) that weighs colour, or a
+    method (an ``xyzrgb`` network) that reads colour itself."""
     config = getattr(method, "config", None)
-    return float(getattr(config, "colour_weight", 0.0)) > 0.0
+    return float(getattr(config, "colour_weight", 0.0)) > 0.0 or bool(getattr(method, "reads_colour", False))
 
 
 def _has_colour(dataset: BopDataset, split: str) -> bool:
