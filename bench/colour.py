@@ -4,7 +4,8 @@
         [--rounds 2] [--work work/colour] [--colour-icp]
 
 Sets: ``synth`` a generated RGB-D split (painted procedural objects plus shape-symmetric boxes and cans told
-apart only by colour, lit with exposure and white balance drawn per image), ``ycbv`` the 260 shared real YCB-V
+apart only by colour, lit with exposure and white balance drawn per image), ``clutter`` the bench's cluttered
+table-top split of YCB-V models rendered with their albedo, ``ycbv`` the 260 shared real YCB-V
 instances (per-vertex albedo models), ``lmo`` the shared LM-O frame (vertex-coloured models). A set whose
 folder is absent is reported as not run. Each (set, method) runs depth-only and with colour in alternating
 rounds; the rows of every round must be equal (determinism), and the time is the wall time of the whole
@@ -33,8 +34,9 @@ from posereg.metrics.bootstrap import ar_difference, ar_interval
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 METHODS = ("dcp-mn+icp", "icp24+icp", "ppf+icp")
-SETS = ("synth", "ycbv", "lmo")
+SETS = ("synth", "clutter", "ycbv", "lmo")
 SYNTH = {"scenes": {"test": 4}, "images_per_scene": 8, "n_objects": 4, "symmetric_objects": 4, "seed": 7}
+CLUTTER = {"images": 24, "seed": 7}
 
 
 @dataclass(frozen=True)
@@ -59,12 +61,43 @@ def synth_set(work: Path) -> BenchSet:
     return BenchSet("synth", out, "test", False)
 
 
+def clutter_set(work: Path) -> BenchSet | None:
+    """The cluttered table-top split of bench.inputs (YCB-V's models at rest, 30–70 % visible) rendered with
+    their albedo, smaller; None without the shared YCB-V models."""
+    from bench.inputs import CLUTTER_OBJECTS, CLUTTER_VISIBILITY
+    from posereg.synth.writer import generate_dataset
+
+    models = SHARED / "ycbv-real" / "ycbv" / "models"
+    if not models.is_dir():
+        return None
+    out = work / "clutter-rgbd"
+    spec = {"images": CLUTTER["images"], "objects": list(CLUTTER_OBJECTS), "seed": CLUTTER["seed"]}
+    manifest = out / "bench-manifest.json"
+    if not (manifest.is_file() and json.loads(manifest.read_text()) == spec):
+        generate_dataset(
+            out,
+            models_dir=models,
+            scenes={"train": 0, "test": 1},
+            images_per_scene={"train": 1, "test": CLUTTER["images"]},
+            seed=CLUTTER["seed"],
+            table_top=True,
+            visibility=CLUTTER_VISIBILITY,
+            obj_ids=CLUTTER_OBJECTS,
+            overwrite=True,
+        )
+        write_json(manifest, spec)
+    return BenchSet("clutter", out, "test", False)
+
+
 def bench_sets(names: list[str], work: Path) -> tuple[list[BenchSet], list[str]]:
     """The sets asked for that are here, and a line for each that is not."""
     found, missing = [], []
     for name in names:
         if name == "synth":
             found.append(synth_set(work))
+        elif name == "clutter":
+            c = clutter_set(work)
+            (found.append(c) if c is not None else missing.append(name))
         elif name == "ycbv":
             root = SHARED / "ycbv-real" / "ycbv"
             (
