@@ -32,7 +32,13 @@ from posereg.fsutil import atomic_write, write_json
 from posereg.metrics import evaluate
 from posereg.metrics.bootstrap import ar_difference, ar_interval
 
-SHARED = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # run as a script by bench/sections.py, from the checkout
+
+from bench.inputs import CLUTTER_OBJECTS, CLUTTER_VISIBILITY  # noqa: E402
+
+SHARED = ROOT.parent / "shared" / "data"
+TITLE = "RGB-D: colour in the +icp verification"
 METHODS = ("dcp-mn+icp", "icp24+icp", "ppf+icp")
 SETS = ("synth", "clutter", "ycbv", "lmo")
 SYNTH = {"scenes": {"test": 4}, "images_per_scene": 8, "n_objects": 4, "symmetric_objects": 4, "seed": 7}
@@ -64,7 +70,6 @@ def synth_set(work: Path) -> BenchSet:
 def clutter_set(work: Path) -> BenchSet | None:
     """The cluttered table-top split of bench.inputs (YCB-V's models at rest, 30–70 % visible) rendered with
     their albedo, smaller; None without the shared YCB-V models."""
-    from bench.inputs import CLUTTER_OBJECTS, CLUTTER_VISIBILITY
     from posereg.synth.writer import generate_dataset
 
     models = SHARED / "ycbv-real" / "ycbv" / "models"
@@ -199,8 +204,6 @@ def report(results: dict[str, dict[str, dict]], sets: list[BenchSet], notes: lis
     stamp = os.popen("git rev-parse --short HEAD 2>/dev/null").read().strip() or "unknown"
     dirty = " (dirty tree)" if os.popen("git status --porcelain -- posereg bench 2>/dev/null").read() else ""
     lines = [
-        "# RGB-D: colour in the +icp verification",
-        "",
         f"Written by `python -m bench.colour` at commit {stamp}{dirty}, {rounds} alternating round(s). AR "
         "with its 95 % interval over images; Δ = RGB-D − depth-only, paired over the same images and "
         "target clouds (ahead / behind when the interval excludes 0). Time: wall time of the whole export "
@@ -280,12 +283,13 @@ def main(argv: list[str] | None = None) -> int:
                 continue
             results[s.name][name] = r
             d, c = r["scores"][False].overall["ar"], r["scores"][True].overall["ar"]
-            print(f"{s.name} {name}: AR {d:.3f} → {c:.3f}, time ×{r['ratio']:.2f}", flush=True)
+            line = f"{s.name} {name}: AR {d:.3f} → {c:.3f}, time ×{r['ratio']:.2f}"
+            print(line, file=sys.stderr, flush=True)
     text = report(results, sets, notes, args.rounds)
     with atomic_write(args.out) as f:
-        f.write(text)
+        f.write(f"# {TITLE}\n\n{text}")
     write_json(args.json or args.out.with_suffix(".json"), figures(results), indent=1)
-    print(text)
+    print(text)  # stdout is the table alone: bench/sections.py puts it into BENCHMARKS.md
     return 0
 
 

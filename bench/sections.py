@@ -27,6 +27,11 @@ EXTRA_SECTIONS = (
         ["--workers", "1", "--repeat", "2"],
     ),
     ("One-shot `register`: cold and warm, against `bop-export` per instance", "bench/bench_register.py", []),
+    (
+        "RGB-D: every method with and without colour, paired (`bench/colour.py`, also BENCHMARKS-colour.md)",
+        "bench/colour.py",
+        ["--rounds", "2", "--out", "BENCHMARKS-colour.md"],
+    ),
 )
 
 
