@@ -7,7 +7,11 @@ ranked by the scene points' truncated mean distance to the model plus, with a :c
 scene point, the mask pulling the silhouette back (depth and mask as L1 costs), and the best by the same
 ranking is the pose (no view: Open3D ICP at half the distance), scored by its fitness. Why: the right pose is
 often in an ICP basin of some hypothesis, not the first pick, so every hypothesis is aligned before any is
-chosen. Measurements: docs/EXPERIMENTS.md, "Design notes moved from the code".
+chosen. With a colour image and a coloured model the ranking also weighs how well the model's colours match
+the image (:class:`~posereg.methods.verify.ColourMatch`), the best pick's turns that depth cannot tell apart
+(:mod:`posereg.methods.turns`) join the picks when their colour says so, and a pose with a continuous axis is
+swept about it; without either, every step is the depth-only one. Measurements: docs/EXPERIMENTS.md,
+"Design notes moved from the code" and session 18.
 """
 
 from __future__ import annotations
