@@ -273,13 +273,19 @@ def _register(
     views: list[View],
     names: list[str],
 ) -> list[RegistrationResult | PoseregError]:
-    """One batched call; if it fails on bad input, retry one by one so only the bad instance fails."""
+    """One batched call; if it fails on bad input, retry one by one so only the bad instance fails.
+
+    Each result keeps its method's stage times, plus an equal share of whatever of the call's measured wall
+    time those stages do not cover ('other': the batch's own bookkeeping), so an image's time is what the
+    call cost, not only what its stages timed."""
     try:
         t0 = time.perf_counter()
         out: list = method.register_batch(models, clouds, None, views)
-        share = (time.perf_counter() - t0) / max(len(models), 1)
+        wall = time.perf_counter() - t0
+        covered = sum(sum(r.timings.values()) for r in out)
+        rest = max(wall - covered, 0.0) / max(len(models), 1)
         for r in out:
-            r.timings = r.timings or {"register": share}
+            r.timings = {**r.timings, "other": rest} if r.timings else {"register": wall / max(len(out), 1)}
     except PoseregError:
         out = []
         for m, y, v, n in zip(models, clouds, views, names, strict=True):

@@ -166,7 +166,7 @@ def test_export_with_ransac_icp_recovers_poses_and_reports_failures(tiny, tmp_pa
     assert "000002.png" in reasons[(2, 1)] and "image not found" in reasons[(2, 1)]
     assert "000003_000000.png" in reasons[(3, 1)]
     ms = report.median_ms()
-    assert {"cloud", "features", "register", "icp", "total"} == set(ms)
+    assert {"cloud", "features", "register", "icp", "other", "total"} == set(ms)
     assert ms["total"] >= ms["icp"] > 0
 
 
@@ -178,6 +178,26 @@ def test_per_image_time_is_the_sum_of_its_instances(tiny, tmp_path):
     clouds = report.stage_seconds["cloud"]
     assert len(im1) == 2 and 0.5 <= im1[0].time < 0.5 + 2 * max(clouds) + 1e-9
     assert report.n_instances == 6 and report.n_targets == 6  # 7 GT instances: image 2 fails as a whole
+
+
+class SlowBatch(CentroidPose):
+    """A batch call that spends time its stages do not time (bookkeeping around them)."""
+
+    def register_batch(self, models, targets, inits=None, views=None):
+        import time
+
+        time.sleep(0.3)
+        return super().register_batch(models, targets, inits, views)
+
+
+def test_image_times_cover_the_whole_batched_call(tiny, tmp_path):
+    """The CSV's times add up to the wall time of register_batch, not only to what its stages timed (break
+    it: with the stage times alone the images sum to 0 here)."""
+    out = tmp_path / "r.csv"
+    report = export_dataset(tiny, "test", SlowBatch(network_s=0.0), out)
+    per_image = {(e.scene_id, e.im_id): e.time for e in validate_csv(out, tiny)}
+    clouds = sum(report.stage_seconds["cloud"])
+    assert 0.3 <= sum(per_image.values()) <= 0.3 + clouds + 0.2
 
 
 def test_resume_skips_images_already_in_the_csv(tiny, tmp_path):
