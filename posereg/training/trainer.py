@@ -33,6 +33,7 @@ from posereg.fsutil import write_json
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.losses import choose_symmetry, nll_loss, svd_loss
 from posereg.models.build import build_model
+from posereg.models.config import ModelConfig
 from posereg.models.dcp import matches_from_log_assignment, pose_from_matches
 from posereg.models.device import resolve_device
 from posereg.training import idam as idam_training
@@ -270,7 +271,11 @@ class Trainer:
             self.earlier = None if None in spent else (float(spent[0]), float(spent[1]))
         elif init is not None:
             first = read_checkpoint(init)
-            if first.get("model_config") != self.config.model.to_dict():
+            try:  # rebuilt, so a field an older checkpoint lacks takes its default (as loading does)
+                theirs = ModelConfig.from_dict(first.get("model_config") or {})
+            except (PoseregError, TypeError, ValueError):
+                theirs = None
+            if theirs != self.config.model:
                 raise input_error(init, "checkpoint has another model configuration than this run")
             self.model.load_state_dict(first["model_state"])
             self.origin = {"checkpoint": str(init), "step": int(first.get("step", 0))}
