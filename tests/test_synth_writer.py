@@ -29,6 +29,15 @@ def noisy(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
+def noisy_plain(tmp_path_factory):
+    """The same dataset without colour: the same depth, masks and GT, with the meshes as generated (the
+    painted PLYs are the same surfaces refined to ~20k vertices, too many for the Python rasteriser)."""
+    out = tmp_path_factory.mktemp("synth_plain") / "ds"
+    generate_dataset(out, scenes=1, images_per_scene=2, seed=0, colour=False)
+    return out
+
+
+@pytest.fixture(scope="module")
 def clean(tmp_path_factory):
     """Perfect depth and exact masks: 1 scene × 2 images of the train split."""
     out = tmp_path_factory.mktemp("synth_clean") / "ds"
@@ -108,11 +117,10 @@ def test_layout_is_complete_and_reads_with_posereg_bop(noisy):
         assert summary["splits"][split] == {"scenes": 1, "images": 2, "instances": n}
 
 
-def test_gt_poses_reproduce_the_masks(noisy):
+def test_gt_poses_reproduce_the_masks(noisy_plain):
     """Re-rendering each GT pose (models and poses read back from the files) gives mask/ (IoU > 0.98),
     and so does an independent triangle rasteriser."""
-    out, _, _ = noisy
-    ds = BopDataset(out, "synth")
+    ds = BopDataset(noisy_plain, "synth")
     renderer = DepthRenderer(LM_K, 640, 480)
     checked = 0
     for split in SPLITS:
