@@ -263,7 +263,10 @@ def test_icp24_export_on_the_real_lmo_frame_finds_most_gt_poses(tmp_path):
 
     ds = BopDataset(LMO, "lmo")
     out = tmp_path / "icp-icp_lmo-test.csv"
-    report = export_dataset(ds, "test", make_method("icp+icp", hypotheses=24), out)
+    # the depth path (bench/colour.py scores this frame with colour too): no per-model symmetry search
+    report = export_dataset(
+        ds, "test", make_method("icp+icp", hypotheses=24, colour=False), out, colour=False
+    )
     rows = validate_csv(out, ds)
     assert sorted(e.obj_id for e in rows) == [1, 5, 6, 8, 9, 10, 11, 12]
     assert report.failures == []
