@@ -27,12 +27,17 @@ EXTRA_SECTIONS = (
         ["--workers", "1", "--repeat", "2"],
     ),
     ("One-shot `register`: cold and warm, against `bop-export` per instance", "bench/bench_register.py", []),
-    (
-        "RGB-D: every method with and without colour, paired (`bench/colour.py`, also BENCHMARKS-colour.md)",
-        "bench/colour.py",
-        ["--rounds", "2", "--out", "BENCHMARKS-colour.md"],
-    ),
 )
+COLOUR_TITLE = "RGB-D: every method with and without colour, paired (`bench/colour.py`)"
+
+
+def colour_args(mode: Mode) -> list[str]:
+    """bench/colour.py's arguments: every set in the full and eval modes (two alternating rounds), the
+    generated split with ICP from the hypotheses alone in the short ones; its own file under work/."""
+    out = ["--out", f"work/colour/BENCHMARKS-colour-{mode.name}.md", "--work", "work/colour"]
+    if mode.name in ("full", "eval"):
+        return [*out, "--rounds", "2"]
+    return [*out, "--sets", "synth", "--methods", "icp24+icp", "--rounds", "1"]
 
 
 CPU_SPEED_TITLE = "Speed: the `cpu` DCP-MN (24 hypotheses) vs RANSAC+ICP — YCB-V (alternating rounds)"
@@ -55,7 +60,7 @@ def cpu_speed_args(checkpoint: Path, mode: Mode) -> list[str]:
 def sections(mode: Mode, checkpoints: dict[str, Path] | None) -> list[tuple[str, str, list[str]]]:
     """(title, script, arguments) of every section: the timing targets' first when their checkpoint is
     there."""
-    out = list(EXTRA_SECTIONS)
+    out = [*EXTRA_SECTIONS, (COLOUR_TITLE, "bench/colour.py", colour_args(mode))]
     if checkpoints and "dcp-mn" in checkpoints and YCBV.is_dir():
         args = cpu_speed_args(checkpoints["dcp-mn"], mode)
         out.insert(0, (CPU_SPEED_TITLE, SPEED_SCRIPT, args))
