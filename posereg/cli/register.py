@@ -218,6 +218,7 @@ def register(
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))
     table.add_row("t (mm)", " ".join(f"{v:.2f}" for v in res.t))
     table.add_row("score", f"{res.score:.4f}")
+    table.add_row("colour", "matched (--rgb)" if colour_used else "not used (depth only)")
     table.add_row("matches", "-" if res.matches is None else str(len(res.matches)))
     table.add_row("time (ms)", ", ".join(f"{k} {1000 * v:.1f}" for k, v in res.timings.items()))
     table.add_row("total (ms)", f"{1000 * sum(res.timings.values()):.1f}")
