@@ -1,6 +1,6 @@
 """The README's measured figures come from committed files: every AR (0.ddd), millisecond and ratio figure
 of a paragraph appears in a file that paragraph names (BENCHMARKS.md, BENCHMARKS-eval.md,
-docs/EXPERIMENTS.md)."""
+BENCHMARKS-colour.md, docs/EXPERIMENTS.md)."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 SOURCES = {
     "BENCHMARKS.md": "BENCHMARKS.md",
     "BENCHMARKS-eval.md": "BENCHMARKS-eval.md",
+    "BENCHMARKS-colour.md": "BENCHMARKS-colour.md",
     "EXPERIMENTS": "docs/EXPERIMENTS.md",
 }
 FIGURE = re.compile(
@@ -49,6 +50,7 @@ def test_the_check_catches_a_figure_from_an_uncommitted_file():
     files = {
         "BENCHMARKS.md": "| icp24+icp | 0.764 |\n128.4 ms",
         "BENCHMARKS-eval.md": "166 ms",
+        "BENCHMARKS-colour.md": "",
         "EXPERIMENTS": "",
     }
     assert figures_without_source("ICP reaches 0.764 in 128.4 ms (`BENCHMARKS.md`).", files) == []
