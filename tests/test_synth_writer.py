@@ -41,7 +41,7 @@ def noisy_plain(tmp_path_factory):
 def clean(tmp_path_factory):
     """Perfect depth and exact masks: 1 scene × 2 images of the train split."""
     out = tmp_path_factory.mktemp("synth_clean") / "ds"
-    generate_dataset(out, scenes=1, images_per_scene=2, seed=1, splits=("train",), noise=None)
+    generate_dataset(out, scenes=1, images_per_scene=2, seed=1, splits=("train",), noise=None, colour=False)
     return out
 
 
@@ -207,17 +207,17 @@ def test_test_targets_list_the_visible_instances(noisy):
     assert targets == expected and summary["targets"] == len(expected) > 0
 
 
-def test_progress_and_determinism(noisy, tmp_path):
-    out, _, calls = noisy
+def test_progress_and_determinism(noisy, noisy_plain, tmp_path):
+    _, _, calls = noisy
     assert calls == [(i, 4) for i in range(1, 5)]
-    same = tmp_path / "same"
-    generate_dataset(same, scenes=1, images_per_scene=2, seed=0)
+    out, same = noisy_plain, tmp_path / "same"  # colour's own determinism: tests/test_synth_colour.py
+    generate_dataset(same, scenes=1, images_per_scene=2, seed=0, colour=False)
     files = sorted(p.relative_to(out) for p in out.rglob("*") if p.is_file())
     assert files == sorted(p.relative_to(same) for p in same.rglob("*") if p.is_file())
     for rel in files:
         assert (out / rel).read_bytes() == (same / rel).read_bytes(), rel
     other = tmp_path / "other"
-    generate_dataset(other, scenes=1, images_per_scene=1, seed=7, splits=("test",))
+    generate_dataset(other, scenes=1, images_per_scene=1, seed=7, splits=("test",), colour=False)
     a = (out / "test/000000/depth/000000.png").read_bytes()
     assert a != (other / "test/000000/depth/000000.png").read_bytes()
     assert (out / "models/obj_000001.ply").read_bytes() != (other / "models/obj_000001.ply").read_bytes()
@@ -235,9 +235,11 @@ def test_refuses_bad_input_and_overwrites_only_when_asked(noisy, tmp_path):
     with pytest.raises(PoseregError, match="non-negative integer"):
         generate_dataset(tmp_path / "c", scenes=-1)
     target = tmp_path / "d"
-    generate_dataset(target, scenes=1, images_per_scene=1, splits=("train",))
+    generate_dataset(target, scenes=1, images_per_scene=1, splits=("train",), colour=False)
     (target / "stale.txt").write_text("old")
-    summary = generate_dataset(target, scenes=1, images_per_scene=1, splits=("test",), overwrite=True)
+    summary = generate_dataset(
+        target, scenes=1, images_per_scene=1, splits=("test",), overwrite=True, colour=False
+    )
     assert not (target / "stale.txt").exists() and not (target / "train").exists()
     assert (target / "test_targets_bop19.json").is_file() and summary["splits"]["test"]["images"] == 1
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no staging folders left
@@ -246,7 +248,9 @@ def test_refuses_bad_input_and_overwrites_only_when_asked(noisy, tmp_path):
 @pytest.mark.skipif(not LMO_MODELS.is_dir(), reason="shared LM-O data not available")
 def test_with_bop_models_folder(tmp_path):
     out = tmp_path / "lmo_synth"
-    summary = generate_dataset(out, models_dir=LMO_MODELS, scenes=1, images_per_scene=1, splits=("test",))
+    summary = generate_dataset(
+        out, models_dir=LMO_MODELS, scenes=1, images_per_scene=1, splits=("test",), colour=False
+    )
     ds = BopDataset(out, "synth")
     assert summary["objects"] == ds.obj_ids == [1, 5, 6, 8, 9, 10, 11, 12]
     assert bio.load_json(out / "models" / "models_info.json") == bio.load_json(
@@ -277,7 +281,7 @@ def test_models_folder_without_models_info_gets_computed_diameters(tmp_path):
     for name in ("obj_000001.ply", "obj_000005.ply", "obj_000009.ply"):
         (models / name).write_bytes((LMO_MODELS / name).read_bytes())
     out = tmp_path / "ds"
-    generate_dataset(out, models_dir=models, scenes=1, images_per_scene=1, splits=("train",))
+    generate_dataset(out, models_dir=models, scenes=1, images_per_scene=1, splits=("train",), colour=False)
     ours, theirs = BopDataset(out).models_info, bio.read_models_info(LMO_MODELS / "models_info.json")
     assert sorted(ours) == [1, 5, 9]
     for obj_id in ours:
@@ -304,6 +308,7 @@ def test_table_top_objects_rest_on_a_face_and_targets_keep_the_visibility_range(
         visibility=(0.3, 0.7),
         obj_ids=[1, 2, 3],
         noise=None,
+        colour=False,
     )
     ds = BopDataset(out, "synth")
     raw = bio.load_json(out / "test" / "000000" / "scene_camera.json")
