@@ -77,3 +77,12 @@ def test_read_detections_and_one_line_errors(tmp_path):
         read_detections(p)
     with pytest.raises(PoseregError, match="not found"):
         read_detections(tmp_path / "none.json")
+
+
+@pytest.mark.parametrize("score", [-0.5, float("nan"), float("inf")])
+def test_a_negative_or_non_finite_score_is_refused(tmp_path, score):
+    p = tmp_path / "dets.json"
+    entry = {"scene_id": 2, "image_id": 3, "category_id": 5, "score": score, "bbox": [3, 2, 5, 7]}
+    p.write_text(json.dumps([{**entry, "segmentation": rle_encode(_mask_b())}]))  # NaN / Infinity literals
+    with pytest.raises(PoseregError, match="detection 0: score .* is not a finite number ≥ 0"):
+        read_detections(p)

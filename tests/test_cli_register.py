@@ -315,3 +315,16 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
         assert run(["register", frame["depth"], dets, frame["model"], *common, *extra]) == 2
         err = capsys.readouterr().err
         assert problem in err and str(dets) in err and len(err.strip().splitlines()) == 1
+    other = tmp_path / "other.json"  # a detection of object 2, and one of image 7
+    io.write_json(
+        other,
+        [
+            {**entry, "category_id": 2, "score": 0.8, "segmentation": rle_encode(mask)},
+            {**entry, "image_id": 7, "score": 0.8, "segmentation": rle_encode(mask)},
+        ],
+    )
+    cam = ["--camera", f"{frame['camera']}:0", "--method", "icp", "--no-icp", "--init", init]
+    for index, problem in ((0, "is of object 2, the model obj_000001.ply is object 1"), (1, "is in image 7")):
+        assert run(["register", frame["depth"], other, frame["model"], *cam, "--detection-index", index]) == 2
+        err = capsys.readouterr().err
+        assert problem in err and str(other) in err and len(err.strip().splitlines()) == 1

@@ -160,8 +160,20 @@ def test_register_warns_about_a_model_in_metres(tmp_path, capsys):
     depth[200:260, 300:360] = 700.0
     io.write_depth(tmp_path / "d.png", depth)
     io.write_mask(tmp_path / "k.png", depth > 0)
-    main(["register", str(tmp_path / "d.png"), str(tmp_path / "k.png"), str(tmp_path / "m.ply"), "--K", KARG])
-    assert "looks like metres" in capsys.readouterr().err
+    args = [
+        "register",
+        str(tmp_path / "d.png"),
+        str(tmp_path / "k.png"),
+        str(tmp_path / "m.ply"),
+        "--K",
+        KARG,
+    ]
+    assert main(args) == 2  # the masked depth is ~70 mm across, the mesh 0.2: refused, saying why
+    err = capsys.readouterr().err
+    assert "looks like metres" in err and "--force" in err and len(err.strip().splitlines()) == 1
+    main([*args, "--force", "--method", "icp"])  # forced past the check: warned, then what the fit says
+    err = capsys.readouterr().err
+    assert "warning:" in err and "looks like metres" in err and "--force registers anyway" not in err
 
 
 def test_camera_depth_scale_is_required_unless_given(tmp_path):

@@ -132,8 +132,8 @@ def read_detections(path: str | Path) -> list[Detection]:
             )
         except (KeyError, TypeError, ValueError, IndexError) as e:
             raise input_error(path, f"detection {i}: missing or malformed field ({e})") from None
-        if not np.isfinite(det.score):
-            raise input_error(path, f"detection {i}: score is not finite")
+        if not np.isfinite(det.score) or det.score < 0:
+            raise input_error(path, f"detection {i}: score {det.score} is not a finite number ≥ 0")
         out.append(det)
     return out
 

@@ -9,6 +9,7 @@ With no --method / --checkpoint it runs the shipped DCP-MN weights, 24 rotation 
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -55,8 +56,8 @@ def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = 
 ROTATION_TOL = 1e-3
 
 
-def _detection(path: Path, index: int | None, shape: tuple[int, int]) -> tuple[np.ndarray, float]:
-    """Entry ``index`` of a detections JSON → (mask (H, W) bool, the detector's score)."""
+def _detection(path: Path, index: int | None, shape: tuple[int, int]):
+    """Entry ``index`` of a detections JSON → (mask (H, W) bool, the Detection)."""
     from posereg.bop.detections import detection_mask, read_detections
 
     dets = read_detections(path)
@@ -72,7 +73,17 @@ def _detection(path: Path, index: int | None, shape: tuple[int, int]) -> tuple[n
         raise input_error(path, str(e)) from None
     if not m.any():
         raise input_error(path, f"detection {index}: mask is empty")
-    return m, dets[index].score
+    return m, dets[index]
+
+
+def check_detection_fits(det, path: Path, index: int | None, model: Path, camera: str | None) -> None:
+    """Refuse a detection of another object than MODEL (named obj_NNNNNN) or of another image than
+    --camera FILE:IM_ID: its mask would be registered against the wrong thing."""
+    name = f"{path}: detection {index or 0}"
+    if (m := re.fullmatch(r"obj_(\d+)", model.stem)) and int(m[1]) != det.obj_id:
+        raise PoseregError(f"{name} is of object {det.obj_id}, the model {model.name} is object {int(m[1])}")
+    if camera is not None and (m := re.fullmatch(r".*:(\d+)", camera)) and int(m[1]) != det.im_id:
+        raise PoseregError(f"{name} is in image {det.im_id}, --camera names image {int(m[1])}")
 
 
 def read_init(path: Path) -> np.ndarray:
@@ -150,10 +161,17 @@ def register(
     seed: mo.Seed = 0,
     colour: mo.UseColour = True,
     cache_dir: mo.CacheDir = None,
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="Register even when the masked depth cannot show the model (a wrong depth scale, intrinsics, "
+        'mesh units or mask); the reason is then a warning, in the JSON\'s "warnings" too.',
+    ),
 ) -> None:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
     from posereg import diskcache
     from posereg.geometry.clouds import CloudParams
+    from posereg.geometry.plausibility import implausible
     from posereg.pipeline import combined_score, estimate_pose
 
     diskcache.use(cache_dir)
@@ -169,7 +187,9 @@ def register(
     io.check_K(cam.K, depth_mm.shape[1], depth_mm.shape[0], "--K" if K is not None else camera)
     det_score = None
     if mask.suffix.lower() == ".json":
-        mask_b, det_score = _detection(mask, detection_index, depth_mm.shape)
+        mask_b, det = _detection(mask, detection_index, depth_mm.shape)
+        check_detection_fits(det, mask, detection_index, model, camera)
+        det_score = det.score
     elif detection_index is not None:
         raise input_error(mask, "--detection-index needs MASK to be a detections JSON")
     else:
@@ -177,8 +197,8 @@ def register(
     if not mask_b.any():
         raise input_error(mask, "mask is empty")
     obj = io.read_model(model, 0)
-    if (warning := io.model_units_warning(obj)) is not None:
-        err_console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
+    metres = io.model_units_warning(obj)
+    warnings = [metres] if metres is not None else []
     T0 = read_init(init) if init is not None else None
     image = io.read_colour(rgb, depth_mm.shape) if rgb is not None else None  # (H, W, 3)
     meth = mo.MethodOptions(
@@ -194,6 +214,15 @@ def register(
         seed,
         colour,
     ).build()
+    if (bad := implausible(depth_mm, mask_b, cam.K, obj.diameter)) is not None:
+        at_fault, why = bad  # a mask's size is judged at the depth's distance: either may be wrong
+        culprit = f"{depth} with {mask}" if at_fault == "mask" else str(depth)
+        if not force:  # a mesh that looks like metres explains it: say that, once
+            problem = f"{metres}; the masked depth agrees" if metres else f"{culprit}: {why}"
+            raise PoseregError(f"{problem} (--force registers anyway)")
+        warnings.append(f"{culprit}: {why}")
+    for warning in warnings:
+        err_console.print(f"[yellow]warning:[/] {warning}", highlight=False, soft_wrap=True)
     from posereg.pipeline import uses_colour
 
     colour_used = image is not None and obj.colour is not None and uses_colour(meth)
@@ -228,7 +257,7 @@ def register(
     if rgb is not None:
         files["rgb"] = str(rgb)
     if out is not None:
-        write_json(out, {**pose_record(res, meth.name, files), "colour": colour_used})
+        write_json(out, {**pose_record(res, meth.name, files), "colour": colour_used, "warnings": warnings})
         console.print(f"pose written to {out}")
     if overlay is not None:
         from posereg.viz import write_overlay

@@ -1,0 +1,132 @@
+"""Inputs that lie (issue 33): a wrong depth scale, intrinsics, mesh units or mask is refused before
+registration, on one line naming the file, unless ``--force``; correct frames are never refused."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from test_cli_register import KARG, K, drill_view
+
+from posereg.bop import io
+from posereg.bop.dataset import BopDataset
+from posereg.cli import main
+from posereg.geometry.plausibility import implausible
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+REAL = [(SHARED / "ycbv-real" / "ycbv", "train_real"), (SHARED / "lmo-real" / "lmo", "test")]
+
+
+@pytest.fixture(scope="module")
+def frame(tmp_path_factory) -> dict:
+    """The test drill on a table 1 m away: files (depth in 0.1 mm units, mask, model in mm, camera) and
+    arrays (depth mm, mask, the model's diameter)."""
+    d = tmp_path_factory.mktemp("lie")
+    V, F, depth, label = drill_view()
+    v, u = np.mgrid[: depth.shape[0], : depth.shape[1]]
+    depth = np.where(depth > 0, depth, 1000.0 + 0.2 * v).astype(np.float32)  # (H, W) mm, table behind
+    mask = label == 0
+    files = {k: d / n for k, n in [("depth", "depth.png"), ("mask", "mask.png"), ("model", "obj_000001.ply")]}
+    io.write_depth(files["depth"], depth, 0.1)
+    io.write_mask(files["mask"], mask)
+    io.write_model_ply(files["model"], V, F)
+    io.write_model_ply(d / "model_cm.ply", V / 10.0, F)
+    io.write_mask(d / "inverted.png", ~mask)
+    patch = np.zeros_like(mask)
+    patch[20:24, 20:24] = True  # 16 px of table, far from the drill
+    io.write_mask(d / "patch.png", patch)
+    io.write_json(d / "camera.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
+    diameter = io.read_model(files["model"], 1).diameter
+    return {"dir": d, **files, "depth_mm": depth, "mask_b": mask, "patch": patch, "diameter": diameter}
+
+
+def test_a_correct_frame_passes_and_each_lie_is_named(frame):
+    depth, mask, d = frame["depth_mm"], frame["mask_b"], frame["diameter"]
+    assert implausible(depth, mask, K, d) is None
+    assert implausible(depth * 0.01, mask, K, d)[0] == "depth"  # --depth-scale 0.001 for 0.1
+    assert implausible(depth * 10, mask, K, d) is not None  # no --depth-scale for 0.1: 10× too far
+    assert implausible(depth, ~mask, K, d)[0] == "mask"  # inverted
+    assert implausible(depth, frame["patch"], K, d)[0] == "mask"  # 16 px off the object
+    assert implausible(depth, mask, K, d / 10) is not None  # the mesh in cm
+    assert implausible(depth, mask, K, d / 1000) is not None  # … in m
+    assert implausible(depth, mask, K * np.array([[10, 1, 1], [1, 10, 1], [1, 1, 1]]), d) is not None  # K ×10
+
+
+def _digest(paths) -> dict:
+    return {p: hashlib.sha256(Path(p).read_bytes()).hexdigest() for p in paths}
+
+
+LIES = {  # case → (mask, model, options, the file the line names); forced, each registers but the first
+    "depth scale 0.001 for 0.1": (None, None, ["--K", KARG, "--depth-scale", "0.001"], "depth"),
+    "intrinsics with no depth scale": (None, None, ["--K", KARG], "depth"),
+    "inverted mask": ("inverted.png", None, ["--camera", "camera.json"], "mask"),
+    "16 px mask off the object": ("patch.png", None, ["--camera", "camera.json"], "mask"),
+    "mesh in cm": (None, "model_cm.ply", ["--camera", "camera.json"], "mask"),
+}
+
+
+@pytest.mark.parametrize("case", list(LIES))
+def test_the_lie_is_one_line_naming_the_file_and_force_registers_with_a_warning(
+    case, frame, tmp_path, capsys
+):
+    mask_name, model_name, opts, at_fault = LIES[case]
+    d = frame["dir"]
+    mask = d / mask_name if mask_name else frame["mask"]
+    model = d / model_name if model_name else frame["model"]
+    opts = [str(d / o) if o == "camera.json" else o for o in opts]
+    args = ["register", str(frame["depth"]), str(mask), str(model), *opts, "--method", "icp"]
+    inputs = [frame["depth"], mask, model, *[d / "camera.json"] * ("--camera" in opts)]
+    before = _digest(inputs)
+    assert main(args) == 2
+    out = capsys.readouterr()
+    lines = [ln for ln in out.err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in out.err + out.out, lines
+    assert str({"depth": frame["depth"], "mask": mask}[at_fault]) in lines[0] and "--force" in lines[0]
+    pose = tmp_path / "pose.json"
+    rc = main([*args, "--force", "--out", str(pose)])
+    err = capsys.readouterr().err
+    assert "warning:" in err and "--force registers anyway" not in err
+    if case == "depth scale 0.001 for 0.1":  # 2 mm from the lens: ICP then finds nothing, and says so
+        assert rc == 2 and "no correspondences" in err and not pose.exists()
+    else:
+        assert rc == 0 and len(json.loads(pose.read_text())["warnings"]) == 1
+    assert _digest(inputs) == before
+
+
+def test_the_correct_frame_registers_with_no_warning(frame, tmp_path, capsys):
+    pose = tmp_path / "pose.json"
+    args = [frame["depth"], frame["mask"], frame["model"], "--camera", frame["dir"] / "camera.json"]
+    assert main(["register", *map(str, args), "--method", "icp", "--out", str(pose)]) == 0
+    assert "warning" not in capsys.readouterr().err and json.loads(pose.read_text())["warnings"] == []
+
+
+def test_generated_frames_are_never_refused(tmp_path):
+    from posereg.synth import generate_dataset
+
+    generate_dataset(tmp_path / "ds", scenes=2, images_per_scene=3, seed=3, splits=("test",), colour=False)
+    assert _refused(BopDataset(tmp_path / "ds"), "test") == []
+
+
+@pytest.mark.parametrize("root, split", REAL, ids=["ycbv", "lmo"])
+def test_real_frames_are_never_refused(root, split):
+    if not root.is_dir():
+        pytest.skip(f"{root} not available")
+    assert _refused(BopDataset(root), split) == []
+
+
+def _refused(ds: BopDataset, split: str) -> list[tuple[int, int, int, str]]:
+    """The GT instances of ``split``'s targets the check refuses: (scene, image, object, why)."""
+    out = []
+    for t in ds.targets(split):
+        cam = ds.scene_camera(split, t.scene_id)[t.im_id]
+        depth = ds.depth(split, t.scene_id, t.im_id, cam)
+        for g, gt in enumerate(ds.scene_gt(split, t.scene_id)[t.im_id]):
+            if gt.obj_id == t.obj_id:
+                mask = io.read_mask(ds.mask_path(split, t.scene_id, t.im_id, g), depth.shape)
+                why = implausible(depth, mask, cam.K, ds.models_info[t.obj_id]["diameter"])
+                if why is not None:
+                    out.append((t.scene_id, t.im_id, t.obj_id, why[1]))
+    return out
