@@ -2,7 +2,7 @@
 
 A wrong depth scale, wrong intrinsics, a model in cm or m, or a wrong mask (inverted, tiny, another
 object's) all give a pose with a good fit to the wrong cloud. Each shows as a size that disagrees with
-the model's diameter by a factor a correct frame never reaches (the bounds leave ~3× of margin on the
+the model's diameter by a factor a correct frame does not reach (the bounds leave 1.5–4× of margin on the
 shared YCB-V and LM-O frames and the generated splits: docs/EXPERIMENTS.md, session 19).
 """
 
