@@ -57,9 +57,26 @@ def estimate_pose(
     t0 = time.perf_counter()
     target = target_cloud(depth_mm, mask, K, model.size, rng, params, where=where)  # (N, 3) mm
     cloud_s = time.perf_counter() - t0
-    res = method.register(model, target, init, View(depth_mm, mask, K, rgb))
+    view = View(depth_mm, mask, K, rgb)
+    res = method.register(model, target, init, view)
     _check_finite(res, where)
     res.timings = {"cloud": cloud_s, **res.timings}
+    return flag_support(res, view)
+
+
+# Fewer valid depth pixels than this under the mask and a fit proves little: 16 pixels of table fit any
+# pose's surface. Correct GT masks have ≥ 980 (YCB-V) / 203 (LM-O); 1 % of the generated ones have fewer.
+MIN_SUPPORT_PX = 100
+
+
+def flag_support(res: RegistrationResult, view: View) -> RegistrationResult:
+    """Mark ``res`` unreliable when its view's mask holds fewer than MIN_SUPPORT_PX valid depth pixels, and
+    scale its score by the shortfall (n / MIN_SUPPORT_PX), so that it never reads as a confident pose."""
+    n = int(np.count_nonzero(view.mask & (view.depth_mm > 0)))
+    if n < MIN_SUPPORT_PX:
+        res.reliable = False
+        res.reason = f"the fit rests on {n} depth pixels (fewer than {MIN_SUPPORT_PX})"
+        res.score = float(res.score) * n / MIN_SUPPORT_PX
     return res
 
 
@@ -293,10 +310,11 @@ def _register(
                 out.append(method.register(m, y, None, v))
             except PoseregError as e:
                 out.append(PoseregError(f"{n}: {e}"))
-    for i, (r, n) in enumerate(zip(out, names, strict=True)):
+    for i, (r, n, v) in enumerate(zip(out, names, views, strict=True)):
         if isinstance(r, RegistrationResult):
             try:
                 _check_finite(r, n)
+                flag_support(r, v)
             except PoseregError as e:
                 out[i] = e
     return out

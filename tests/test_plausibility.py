@@ -15,6 +15,8 @@ from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.cli import main
 from posereg.geometry.plausibility import implausible
+from posereg.methods.base import RegistrationResult, View
+from posereg.pipeline import MIN_SUPPORT_PX, flag_support
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 REAL = [(SHARED / "ycbv-real" / "ycbv", "train_real"), (SHARED / "lmo-real" / "lmo", "test")]
@@ -92,7 +94,11 @@ def test_the_lie_is_one_line_naming_the_file_and_force_registers_with_a_warning(
     if case == "depth scale 0.001 for 0.1":  # 2 mm from the lens: ICP then finds nothing, and says so
         assert rc == 2 and "no correspondences" in err and not pose.exists()
     else:
-        assert rc == 0 and len(json.loads(pose.read_text())["warnings"]) == 1
+        record = json.loads(pose.read_text())
+        assert rc == 0 and len(record["warnings"]) == 1
+        if case == "16 px mask off the object":  # 16 pixels fit any surface: said, and scored so
+            assert record["reliable"] is False and "rests on 16 depth pixels" in record["reason"]
+            assert record["score"] <= 0.16
     assert _digest(inputs) == before
 
 
@@ -100,7 +106,19 @@ def test_the_correct_frame_registers_with_no_warning(frame, tmp_path, capsys):
     pose = tmp_path / "pose.json"
     args = [frame["depth"], frame["mask"], frame["model"], "--camera", frame["dir"] / "camera.json"]
     assert main(["register", *map(str, args), "--method", "icp", "--out", str(pose)]) == 0
-    assert "warning" not in capsys.readouterr().err and json.loads(pose.read_text())["warnings"] == []
+    record = json.loads(pose.read_text())
+    assert "warning" not in capsys.readouterr().err and record["warnings"] == []
+    assert record["reliable"] is True and record["reason"] is None
+
+
+@pytest.mark.parametrize("n", [40, MIN_SUPPORT_PX, 3000])
+def test_a_fit_on_too_few_depth_pixels_is_flagged_and_scored_down(n):
+    depth, mask = np.zeros((60, 100)), np.zeros((60, 100), bool)
+    depth.ravel()[:n], mask.ravel()[: n + 50] = 800.0, True  # 50 more mask pixels with no depth
+    res = flag_support(RegistrationResult(np.eye(3), np.zeros(3), 1.0), View(depth, mask, K))
+    assert res.reliable == (n >= MIN_SUPPORT_PX)
+    assert res.score == pytest.approx(min(1.0, n / MIN_SUPPORT_PX))
+    assert (res.reason is None) == res.reliable
 
 
 def test_generated_frames_are_never_refused(tmp_path):

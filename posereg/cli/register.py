@@ -115,6 +115,8 @@ def pose_record(res, method: str, files: dict[str, str]) -> dict:
         "cam_R_m2c": np.asarray(res.R).ravel().tolist(),
         "cam_t_m2c": np.asarray(res.t).ravel().tolist(),
         "score": float(res.score),
+        "reliable": bool(res.reliable),
+        "reason": res.reason,
         "fitness": None if res.fitness is None else float(res.fitness),
         "n_matches": None if res.matches is None else int(len(res.matches)),
         "timings_s": {k: float(v) for k, v in res.timings.items()},
@@ -246,7 +248,9 @@ def register(
     R = np.asarray(res.R)
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))
     table.add_row("t (mm)", " ".join(f"{v:.2f}" for v in res.t))
-    table.add_row("score", f"{res.score:.4f}")
+    table.add_row(
+        "score", f"{res.score:.4f}" + ("" if res.reliable else f" [yellow]unreliable: {res.reason}[/]")
+    )
     table.add_row("colour", "matched (--rgb)" if colour_used else "not used (depth only)")
     table.add_row("matches", "-" if res.matches is None else str(len(res.matches)))
     table.add_row("time (ms)", ", ".join(f"{k} {1000 * v:.1f}" for k, v in res.timings.items()))

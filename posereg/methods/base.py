@@ -118,6 +118,10 @@ class RegistrationResult:
     # (H, 4, 4) model→camera poses the method also considered, best first by its own ranking (the first is
     # the pose above): e.g. one per rotation hypothesis; refinement may verify several (methods/refine.py)
     candidates: np.ndarray | None = None
+    # False when the pose cannot be stood behind whatever its fit (e.g. too few depth pixels): ``reason`` says
+    # why, and ``score`` is then scaled down so that it never reads as a confident pose
+    reliable: bool = True
+    reason: str | None = None
 
     @classmethod
     def from_pose(
