@@ -148,3 +148,21 @@ def _refused(ds: BopDataset, split: str) -> list[tuple[int, int, int, str]]:
                 if why is not None:
                     out.append((t.scene_id, t.im_id, t.obj_id, why[1]))
     return out
+
+
+def test_min_score_flags_a_pose_below_it_and_exits_3(frame, tmp_path, capsys):
+    from posereg.bop.detections import rle_encode
+
+    dets = tmp_path / "dets.json"  # the frame's own mask, detected with confidence 0.5
+    entry = {"scene_id": 0, "image_id": 0, "category_id": 1, "score": 0.5, "bbox": [0, 0, 1, 1]}
+    io.write_json(dets, [{**entry, "segmentation": rle_encode(frame["mask_b"])}])
+    base = ["register", str(frame["depth"]), str(dets), str(frame["model"])]
+    base += ["--camera", str(frame["dir"] / "camera.json"), "--method", "icp"]
+    for min_score, rc, reliable in ((0.4, 0, True), (0.6, 3, False)):  # the score is 0.5 × the fit ≤ 0.5
+        pose = tmp_path / f"pose{min_score}.json"
+        assert main([*base, "--min-score", str(min_score), "--out", str(pose)]) == rc
+        record = json.loads(pose.read_text())
+        assert 0.4 < record["score"] <= 0.5 and record["reliable"] is reliable
+        assert reliable or "below --min-score 0.6" in record["reason"]
+    capsys.readouterr()
+    assert main([*base, "--min-score", "1.5"]) == 2 and "--min-score" in capsys.readouterr().err

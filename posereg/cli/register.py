@@ -163,13 +163,19 @@ def register(
     seed: mo.Seed = 0,
     colour: mo.UseColour = True,
     cache_dir: mo.CacheDir = None,
+    min_score: float = typer.Option(
+        None,
+        "--min-score",
+        help='A pose scored below this is still printed and written, flagged unreliable ("reliable": '
+        "false), and the command exits 3.",
+    ),
     force: bool = typer.Option(
         False,
         "--force",
         help="Register even when the masked depth cannot show the model (a wrong depth scale, intrinsics, "
         'mesh units or mask); the reason is then a warning, in the JSON\'s "warnings" too.',
     ),
-) -> None:
+) -> int:
     """Estimate the 6D pose of MODEL in one depth frame inside MASK; print it, save JSON / an overlay."""
     from posereg import diskcache
     from posereg.geometry.clouds import CloudParams
@@ -178,6 +184,8 @@ def register(
 
     diskcache.use(cache_dir)
 
+    if min_score is not None and not 0 <= min_score <= 1:
+        raise input_error("--min-score", f"must lie in [0, 1] (scores do), got {min_score}")
     if depth_scale is not None and (not np.isfinite(depth_scale) or depth_scale <= 0):
         raise input_error("--depth-scale", f"must be positive, got {depth_scale}")
     for path, what in ((out, "--out"), (overlay, "--overlay")):
@@ -244,6 +252,9 @@ def register(
 
     if det_score is not None:
         res.score = combined_score(det_score, res.score)
+    below = min_score is not None and res.score < min_score
+    if below and res.reliable:
+        res.reliable, res.reason = False, f"score {res.score:.4f} is below --min-score {min_score:g}"
     table = Table(title=f"{meth.name}: {model.name} in {depth.name}", show_header=False)
     R = np.asarray(res.R)
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))
@@ -270,3 +281,4 @@ def register(
             image = (image * 255).astype(np.uint8)
         write_overlay(overlay, obj, cam.K, (res.R, res.t), rgb=image, depth_mm=depth_mm, mask=mask_b)
         console.print(f"overlay written to {overlay}")
+    return 3 if below else 0
