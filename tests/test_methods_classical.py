@@ -18,6 +18,7 @@ from posereg.geometry.clouds import target_cloud
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, euler_zyx, rotation_error_deg, transform
 from posereg.methods.base import RegistrationMethod, RegistrationResult
+from posereg.methods.confidence import Confidence
 from posereg.methods.config import VerifyConfig
 from posereg.methods.fgr import FGRMethod
 from posereg.methods.global_features import FPFHParams
@@ -175,7 +176,18 @@ def test_refine_improves_a_perturbed_pose(drill, mode):
     rot, trans = errors(res, R)
     assert rot < 1.5 and trans < 3.0, (rot, trans)
     assert res.timings["network"] == 0.5 and res.timings["icp"] > 0.0
-    assert res.score == res.fitness > 0.9
+    assert res.fitness > 0.9
+    # +icp scores the calibrated probability that its pose is right, from the pose's evidence
+    assert res.score == Confidence.shipped()(res.evidence) and 0.0 < res.score < 1.0
+    assert set(res.evidence) == {
+        "fitness",
+        "distance",
+        "silhouette",
+        "free_space",
+        "colour",
+        "gap",
+        "support",
+    }
     # the refined pose explains the scene: median point-to-GT-model distance ~ the cloud's own noise
     back = transform(Y, res.R.T, -res.R.T @ res.t)  # target in the model frame at the estimate
     gt_back = transform(Y, R.T, -R.T @ T_GT)
@@ -183,7 +195,8 @@ def test_refine_improves_a_perturbed_pose(drill, mode):
 
 
 def test_classical_methods_and_refinement_score_their_fitness(drill):
-    """score is the confidence in the pose; every method but a bare network reports its fitness."""
+    """score is the confidence in the pose; every classical method reports its fitness, +icp the
+    calibrated probability that its pose is right (methods/confidence.py)."""
     R = euler_zyx(-1.0, 0.5, 0.8)
     Y = view(drill, R)
     near = perturbed(R, T_GT, 6.0, 10.0)
@@ -192,10 +205,11 @@ def test_classical_methods_and_refinement_score_their_fitness(drill):
         (ICPMethod(hypotheses=24), None),
         (FGRMethod(), None),
         (RANSACMethod(), None),
-        (Refined(FixedPose(near)), None),
     ):
         res = method.register(drill, Y, init)
         assert res.score == res.fitness and 0.0 < res.score <= 1.0, method.name
+    res = Refined(FixedPose(near)).register(drill, Y)
+    assert res.score == Confidence.shipped()(res.evidence) and res.fitness == res.evidence["fitness"]
 
 
 def test_refine_verifies_ranked_candidates(drill):

@@ -122,6 +122,8 @@ class RegistrationResult:
     # why, and ``score`` is then scaled down so that it never reads as a confident pose
     reliable: bool = True
     reason: str | None = None
+    # what the method's confidence was computed from, each term by name (methods/refine.py's _evidence)
+    evidence: dict[str, float] = field(default_factory=dict)
 
     @classmethod
     def from_pose(

@@ -23,6 +23,7 @@ import numpy as np
 
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
+from posereg.geometry.clouds import CloudParams
 from posereg.geometry.colour import colours_at
 from posereg.geometry.surface import (
     SurfaceCache,
@@ -33,6 +34,7 @@ from posereg.geometry.surface import (
     scene_cloud,
 )
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
+from posereg.methods.confidence import Confidence
 from posereg.methods.config import VerifyConfig
 from posereg.methods.icp import run_icp
 from posereg.methods.turns import about, continuous_axes, model_turns
@@ -48,7 +50,8 @@ class Refined(RegistrationMethod):
     ``no_view_icp``: the Open3D ICP ('point'-to-point as the official code, or point-to-'plane' on the mesh
     normals) that ends refinement when no :class:`View` is given; with a view the mask-aware alignment is the
     last stage and it does not run. ``candidates``: how many of the method's ranked poses are verified
-    (default its ``default_candidates``).
+    (default its ``default_candidates``). ``confidence``: the map from the final pose's evidence to its
+    score, the probability that it is right (default: the shipped calibration, methods/confidence.py).
     """
 
     def __init__(
@@ -58,6 +61,7 @@ class Refined(RegistrationMethod):
         config: VerifyConfig = VerifyConfig(),
         surface: SurfaceParams = SurfaceParams(),
         candidates: int | None = None,
+        confidence: Confidence | None = None,
     ):
         if no_view_icp not in ICP_MODES:
             raise ValueError(f"ICP mode must be one of {ICP_MODES}, got {no_view_icp!r}")
@@ -74,6 +78,7 @@ class Refined(RegistrationMethod):
         self._sample_colours: dict[tuple, np.ndarray] = {}  # (S, 3) colours of those samples, per model
         self._model_turns: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per model: turns, axes
         self.name = f"{method.name}+icp" + ("-plane" if no_view_icp == "plane" else "")
+        self.confidence = confidence if confidence is not None else Confidence.shipped()
 
     @property
     def keep(self) -> int:
@@ -132,7 +137,8 @@ class Refined(RegistrationMethod):
             fine, normals, points, aligned[picks], fine_mm, cfg.fine_iterations, pull, floor, cfg
         )
         # ties keep the better-ranked pick
-        T = refined[0] if len(refined) == 1 else refined[int(np.argmin(cost(points, refined)))]
+        costs = cost(points, refined)  # (K,)
+        T = refined[int(np.argmin(costs))]
         if colour is not None:  # depth cannot place a turn about a continuous axis: the print does
             T = self._sweep_axes(model, T, points, cost)
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
@@ -141,14 +147,47 @@ class Refined(RegistrationMethod):
         fitness = float(surface_fitness(fine, points, T[None], d)[0][0])
         if fitness <= 0.0:  # no scene point near the model: a pose, but not one the data supports
             raise PoseregError(f"ICP found no correspondences within {d:.0f} mm of the refined pose")
+        evidence = self._evidence(model, T, refined, costs, points, fine, sil, samples, colour, fitness)
         dt = time.perf_counter() - t0
         return RegistrationResult.from_pose(
             T,
             fitness,
+            score=self.confidence(evidence),
             matches=coarse.matches,
             match_points=coarse.match_points,
             timings={**coarse.timings, "icp": coarse.timings.get("icp", 0.0) + dt},
+            evidence=evidence,
         )
+
+    def _evidence(
+        self,
+        model: ObjectModel,
+        T: np.ndarray,
+        refined: np.ndarray,
+        costs: np.ndarray,
+        points: np.ndarray,
+        fine: SurfaceDistance,
+        sil: Silhouette | None,
+        samples: tuple[np.ndarray, np.ndarray] | None,
+        colour: tuple[ColourMatch, np.ndarray] | None,
+        fitness: float,
+    ) -> dict[str, float]:
+        """What the data say of the final pose T (4, 4), each in [0, 1] or [−1, 1], for its confidence: the
+        fitness; the truncated mean distance over the ranking cap; the silhouette and free-space terms (0
+        with no view); the colour correlation (0 with none); how much worse the best *other* refined pose
+        ranks (``gap``, 1 when there is none: an ambiguous pose has a rival close behind); the share of the
+        target cloud's size that is distinct points (``support``)."""
+        cfg, P = self.config, T[None]
+        out = {"fitness": fitness, "distance": float(surface_fitness(fine, points, P, cfg.rank_cap_mm)[1][0])}
+        out["distance"] /= cfg.rank_cap_mm
+        out["silhouette"] = float(sil.excess(*samples, P)[0]) if sil is not None and samples else 0.0
+        out["free_space"] = float(sil.free_space(*samples, P)[0]) if sil is not None and samples else 0.0
+        out["colour"] = float(colour[0].correlation(*samples, colour[1], P)[0]) if colour and samples else 0.0
+        order = np.argsort(costs, kind="stable")
+        rivals = [order[i] for i in self._distinct(refined[order], model)][1:]
+        out["gap"] = float(min(costs[rivals[0]] - costs[order[0]], 1.0)) if rivals else 1.0
+        out["support"] = min(len(points) / CloudParams().n_target, 1.0)
+        return out
 
     def _distinct(self, poses: np.ndarray, model: ObjectModel) -> list[int]:
         """:func:`~posereg.methods.verify.distinct` at the config's duplicate tolerances."""
