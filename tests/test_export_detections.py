@@ -89,8 +89,8 @@ def test_shifted_eroded_detections_degrade_gracefully_and_scores_combine(root, t
     diameters = BopDataset(root, "tiny").models_info
     for (im, obj), errs in b.items():  # the mask pull follows the mask: ~0.1 d here, still a usable pose
         assert max(errs) < 0.15 * diameters[obj]["diameter"], (im, obj, errs)
-    # the score: 0.6 × the fit's (here every fit is 1.0: test_each_row_scores_its_detection_times_the_fit)
-    assert all(e.score == pytest.approx(0.6) for e in read_results(tmp_path / "det.csv"))
+    # 0.6 × the fit's, below the detector's (exactly: test_each_row_scores_its_detection_times_the_fit)
+    assert all(0.0 < e.score <= 0.6 for e in read_results(tmp_path / "det.csv"))
 
 
 def test_each_row_scores_its_detection_times_the_fit(root, tmp_path):

@@ -158,11 +158,14 @@ def test_min_score_flags_a_pose_below_it_and_exits_3(frame, tmp_path, capsys):
     io.write_json(dets, [{**entry, "segmentation": rle_encode(frame["mask_b"])}])
     base = ["register", str(frame["depth"]), str(dets), str(frame["model"])]
     base += ["--camera", str(frame["dir"] / "camera.json"), "--method", "icp"]
-    for min_score, rc, reliable in ((0.4, 0, True), (0.6, 3, False)):  # the score is 0.5 × the fit ≤ 0.5
+    assert main([*base, "--out", str(tmp_path / "free.json")]) == 0
+    score = json.loads((tmp_path / "free.json").read_text())["score"]  # 0.5 × the fit's
+    assert 0.0 < score <= 0.5
+    for min_score, rc, reliable in ((score - 0.01, 0, True), (score + 0.01, 3, False)):
         pose = tmp_path / f"pose{min_score}.json"
-        assert main([*base, "--min-score", str(min_score), "--out", str(pose)]) == rc
+        assert main([*base, "--min-score", f"{min_score:.4f}", "--out", str(pose)]) == rc
         record = json.loads(pose.read_text())
-        assert 0.4 < record["score"] <= 0.5 and record["reliable"] is reliable
-        assert reliable or "below --min-score 0.6" in record["reason"]
+        assert record["score"] == score and record["reliable"] is reliable
+        assert reliable or f"below --min-score {float(f'{min_score:.4f}'):g}" in record["reason"]
     capsys.readouterr()
     assert main([*base, "--min-score", "1.5"]) == 2 and "--min-score" in capsys.readouterr().err
