@@ -136,6 +136,18 @@ def evaluate_cmd(
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")
     if draws < 0:
         raise PoseregError(f"--draws must be ≥ 0, got {draws}")
+    from posereg import outputs
+
+    written = ("scores.json", "errors.csv", "*.png", "*/scores.json", "*/errors.csv")
+    outputs.check(
+        [
+            *(("RESULTS", r) for r in results),
+            ("--root", root),
+            ("--models-info", models_info),
+            ("--targets", targets),
+        ],
+        [outputs.folder("--out", out, written)],
+    )
     if out is not None:
         check_output_dir(out, "--out")
     for path in results:  # every input readable before the first is scored

@@ -19,6 +19,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from posereg import outputs
 from posereg.bop import io
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console, progress_bar
@@ -116,11 +117,20 @@ def bop_export(
     from posereg import diskcache
     from posereg.bop.dataset import BopDataset
     from posereg.bop.results import method_file_name
-    from posereg.pipeline import export_dataset
+    from posereg.pipeline import export_dataset, lock_path, sidecar_path
 
     diskcache.use(cache_dir)
 
     folder = out.endswith(("/", os.sep)) or Path(out).is_dir()
+    reads = [("--root", root), ("--targets", targets), ("--detections", detections)]
+    reads += mo.checkpoint_inputs(method, checkpoint)
+
+    def no_overwrite(csv: Path) -> None:  # the CSV, its record and its lock: none onto an input
+        writes = [outputs.file("--out", p) for p in (csv, sidecar_path(csv), lock_path(csv))]
+        outputs.check(reads, [*writes, outputs.file("--json", json_out)])
+
+    if not folder:  # a folder's CSV is named after the method: checked once it is built
+        no_overwrite(Path(out))
     (check_output_dir if folder else check_output)(Path(out), "--out")
     if json_out is not None:
         check_output(json_out, "--json")
@@ -152,6 +162,7 @@ def bop_export(
     out_csv = Path(out)
     if folder:
         out_csv = out_csv / method_file_name(meth.name, ds.name, split)
+        no_overwrite(out_csv)
 
     with progress_bar("[bold]{task.description}", remaining=True, transient=False) as bar:
         task = bar.add_task(f"{meth.name} on {ds.name}/{split}", total=None)

@@ -91,6 +91,12 @@ UseColour = Annotated[
 Seed = Annotated[int, typer.Option("--seed", help="Seed of the cloud sampling and RANSAC.")]
 
 
+def checkpoint_inputs(method: str, checkpoint: Path | None) -> list[tuple[str, Path | None]]:
+    """The files a method reads besides the data (for :func:`posereg.outputs.check`): --checkpoint, or
+    --method given as a checkpoint file."""
+    return [("--checkpoint", checkpoint), ("--method", Path(method) if Path(method).is_file() else None)]
+
+
 @dataclass(frozen=True)
 class MethodOptions:
     """What the shared options say; :meth:`build` turns them into a method."""

@@ -18,6 +18,7 @@ import typer
 from rich.progress import Progress
 from rich.table import Table
 
+from posereg import outputs
 from posereg.cli.app import app, console, progress_bar
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
@@ -204,6 +205,8 @@ def prepare(
             raise PoseregError(
                 "prepare synth needs --out DIR (to write the dataset) or --root (to build a cache)"
             )
+        replaced = ("*",) if overwrite else ()
+        outputs.check([("--models", models)], [outputs.folder("--out", out, ("*",), replaced)])
         check_output_dir(out, "--out")
         if symmetric_objects is not None and (symmetric_objects < 0 or models is not None):
             raise PoseregError(
@@ -271,6 +274,9 @@ def _build(
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     out = out or DEFAULT_CACHE_DIR / f"{dataset}-{split}"
+    outputs.check(
+        [("--root", root)], [outputs.folder("--out", out, ("meta.json", "samples.npz", "report.json"))]
+    )
     check_output_dir(out, "--out")  # before the images are read, not when the cache is saved
     with _progress() as bar:
         task = bar.add_task(f"{dataset} {split}", total=None)

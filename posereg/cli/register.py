@@ -16,6 +16,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from posereg import outputs
 from posereg.bop import io
 from posereg.bop.types import Camera
 from posereg.cli import method_options as mo
@@ -37,7 +38,7 @@ def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = 
         except ValueError:
             raise input_error("--K", f"{K!r} is not a comma-separated list of numbers") from None
         return Camera(io.parse_K(values, "--K"))
-    path, _, im = camera.rpartition(":") if ":" in camera and not Path(camera).is_file() else (camera, "", "")
+    path, im = split_camera(camera)
     cams = io.read_scene_camera(path, depth_scale)
     if im:
         try:
@@ -50,6 +51,12 @@ def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = 
     if len(cams) != 1:
         raise input_error(path, f"holds {len(cams)} images: choose one with {path}:IM_ID")
     return next(iter(cams.values()))
+
+
+def split_camera(camera: str) -> tuple[str, str]:
+    """``scene_camera.json[:IM_ID]`` → (the file, the image id or '')."""
+    path, _, im = camera.rpartition(":") if ":" in camera and not Path(camera).is_file() else (camera, "", "")
+    return path, im
 
 
 # How far from orthonormal an --init rotation may be (BOP GT is stored with ~1e-6 rounding).
@@ -188,6 +195,12 @@ def register(
         raise input_error("--min-score", f"must lie in [0, 1] (scores do), got {min_score}")
     if depth_scale is not None and (not np.isfinite(depth_scale) or depth_scale <= 0):
         raise input_error("--depth-scale", f"must be positive, got {depth_scale}")
+    reads = [("DEPTH", depth), ("MASK", mask), ("MODEL", model), ("--init", init), ("--rgb", rgb)]
+    reads += [("--camera", None if camera is None else Path(split_camera(camera)[0]))]
+    outputs.check(
+        reads + mo.checkpoint_inputs(method, checkpoint),
+        [outputs.file("--out", out), outputs.file("--overlay", overlay)],
+    )
     for path, what in ((out, "--out"), (overlay, "--overlay")):
         if path is not None:
             check_output(path, what)

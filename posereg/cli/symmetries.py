@@ -14,6 +14,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
+from posereg import outputs
 from posereg.cli.app import app, console
 from posereg.errors import PoseregError, input_error
 
@@ -47,6 +48,7 @@ def symmetries(
     out = out or models_dir / "models_info_symmetries.json"
     if out.resolve() == (models_dir / "models_info.json").resolve():
         raise input_error(out, "would overwrite the original models_info.json; choose another --out")
+    outputs.check([("MODELS_DIR", models_dir)], [outputs.file("--out", out)])
     if out.parent.exists() and not out.parent.is_dir():
         raise input_error(out, "its folder is a file")
     models = load_models(models_dir)

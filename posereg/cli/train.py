@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING
 import typer
 from rich.table import Table
 
+from posereg import outputs
 from posereg.cli.app import app, console, progress_bar
 from posereg.errors import input_error
 
@@ -169,6 +170,11 @@ def train(
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda."),
     seed: int = typer.Option(0, "--seed", help="Seed (weights, data stream, validation split)."),
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
+    overwrite: bool = typer.Option(
+        False,
+        "--overwrite",
+        help="Replace the previous run in --out (a folder posereg made; its run files only).",
+    ),
     init: Path = typer.Option(
         None, "--init", help="Fine-tune: start from this checkpoint's weights (fresh optimizer, step 0)."
     ),
@@ -221,6 +227,15 @@ def train(
         raise input_error(None, "--symmetries goes with --render")
     if procedural is not None and not render:
         raise input_error(None, "--procedural goes with --render")
+    if main_rank:  # before any data is read: never over an input, never over a previous run unasked
+        from posereg.training.run_dir import CLEARED, RUN_FILES, begin, previous_run
+
+        reads = [("--data", data), ("--check", check), ("--init", init)]
+        reads += [("--render", r) for r in render or []] + [("--symmetries", s) for s in symmetries or []]
+        writes = (*RUN_FILES, "snapshots/*", "cache/*", "check/*", ".lock", outputs.MARKER)
+        cleared = CLEARED if overwrite and not resume and previous_run(out) else ()  # begin: not both
+        outputs.check(reads, [outputs.folder("--out", out, writes, cleared)])
+        begin(out, resume, overwrite)
     if data is not None:
         source: PairCache | OnlineData = _load_data(data, out, split, config.model.n_target, seed, workers)
     else:

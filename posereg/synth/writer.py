@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import trimesh
 
+from posereg import outputs
 from posereg.bop import io
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import atomic_write, write_json
@@ -618,9 +619,9 @@ def generate_dataset(
     ≥ 0.1); ``obj_ids``: only these models of ``models_dir``. ``colour``: painted models and a lit RGB
     (``False``: one flat colour per object, colourless PLY; depth, masks and GT are the same bytes either
     way); ``symmetric_objects``: that many shape-symmetric boxes and cans after the procedural objects,
-    told apart only by colour. Built in a hidden sibling folder, moved into place when complete; a non-empty
-    ``out`` is refused unless ``overwrite``. Summary: ``{"out", "objects", "splits": {split: {"scenes",
-    "images", "instances"}}, "targets", "seconds"}``.
+    told apart only by colour. Built in a hidden sibling folder, moved into place when complete, marked as
+    posereg's (``outputs.MARKER``); a non-empty ``out`` is refused unless ``overwrite`` and marked. Summary:
+    ``{"out", "objects", "splits": {split: {"scenes", "images", "instances"}}, "targets", "seconds"}``.
     """
     t0 = time.perf_counter()
     out = Path(out)
@@ -628,6 +629,10 @@ def generate_dataset(
         raise input_error(out, "exists and is not a folder")
     if out.is_dir() and any(out.iterdir()) and not overwrite:
         raise input_error(out, "folder exists and is not empty (choose another or allow overwriting)")
+    # never over its own models; overwrite only a dataset posereg made (its marker), never a user's folder
+    outputs.check(
+        [("models_dir", models_dir)], [outputs.folder("out", out, ("*",), ("*",) if overwrite else ())]
+    )
     if not splits:
         raise PoseregError("no splits to generate")
     plan = {
@@ -671,6 +676,7 @@ def generate_dataset(
     shutil.rmtree(stage, ignore_errors=True)
     try:
         _write_models(stage, models, models_dir)
+        outputs.mark(stage, "synthetic BOP dataset")
         W, H = IMAGE_SIZE
         K = LM_K
         write_json(

@@ -6,9 +6,11 @@ import contextlib
 import csv
 import io
 import json
+import shutil
 from collections.abc import Iterator
 from pathlib import Path
 
+from posereg import outputs
 from posereg.errors import input_error
 from posereg.fsutil import atomic_write, clean_stale_temps, file_lock
 
@@ -31,24 +33,58 @@ def check_writable(run_dir: Path) -> None:
         raise input_error(run_dir, f"run folder is not writable ({e.strerror or e})") from None
 
 
+PREVIOUS = ("last.pt", "best.pt", "metrics.jsonl")  # a folder holding one of these holds a run
+CLEARED = (*RUN_FILES, SNAPSHOTS, "cache", "check")  # what --overwrite deletes: only what a run writes
+
+
+def previous_run(run_dir: Path) -> list[str]:
+    """The files of an earlier run in ``run_dir`` (an empty metrics.jsonl is no run)."""
+    found = [n for n in PREVIOUS if (run_dir / n).is_file()]
+    return [n for n in found if n != "metrics.jsonl" or (run_dir / n).stat().st_size]
+
+
+def begin(run_dir: Path, resume: bool, overwrite: bool) -> None:
+    """Check, before any data is read, that a run may start in ``run_dir``: a folder holding a previous run
+    needs ``resume`` (with its last.pt) or ``overwrite``; ``overwrite`` deletes only the files a run writes
+    (:data:`CLEARED`), in a folder posereg marked as a run folder. A new or empty folder is marked."""
+    if resume and overwrite:
+        raise input_error(run_dir, "--resume continues the run, --overwrite replaces it: give one")
+    found = previous_run(run_dir)
+    if found and overwrite:
+        outputs.removable(run_dir)
+        with file_lock(run_dir / ".lock", run_dir):
+            for name in CLEARED:
+                p = run_dir / name
+                shutil.rmtree(p) if p.is_dir() else p.unlink(missing_ok=True)
+        found = []
+    if found and not resume:
+        raise input_error(
+            run_dir,
+            f"holds a previous run ({', '.join(found)}); pass --resume to continue it, --overwrite to "
+            "replace it, or pick another --out (nothing was changed)",
+        )
+    if resume and found and "last.pt" not in found:
+        raise input_error(
+            run_dir,
+            f"--resume: no last.pt to continue from, but the folder holds a run ({', '.join(found)}); "
+            "restore last.pt or pick another --out (nothing was changed)",
+        )
+    if not run_dir.exists() or (run_dir.is_dir() and not any(run_dir.iterdir())):
+        check_writable(run_dir)
+        outputs.mark(run_dir, "training run")
+
+
 @contextlib.contextmanager
-def claim(run_dir: Path, resume: bool) -> Iterator[None]:
-    """Rank 0's hold on a run folder for a whole run: writable, an advisory lock on RUN_DIR/.lock (a second
-    run on the folder fails at once), the temp files a killed run left removed, and a ``resume`` without
-    last.pt refused when metrics.jsonl holds a run."""
+def claim(run_dir: Path, resume: bool, overwrite: bool = False) -> Iterator[None]:
+    """Rank 0's hold on a run folder for a whole run: writable, :func:`begin`'s checks, an advisory lock on
+    RUN_DIR/.lock (a second run on the folder fails at once), the temp files a killed run left removed."""
+    begin(run_dir, resume, overwrite)
     check_writable(run_dir)
     with file_lock(run_dir / ".lock", run_dir):
         for name in RUN_FILES:
             clean_stale_temps(run_dir / name)
         for stale in (run_dir / SNAPSHOTS).glob(".step-*.tmp"):
             stale.unlink(missing_ok=True)
-        metrics = run_dir / "metrics.jsonl"
-        if resume and not (run_dir / "last.pt").exists() and metrics.is_file() and metrics.stat().st_size:
-            raise input_error(
-                run_dir,
-                "--resume: no last.pt to continue from, but metrics.jsonl holds a run; "
-                "restore last.pt or pick another --out (nothing was changed)",
-            )
         yield
 
 

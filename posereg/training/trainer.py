@@ -153,6 +153,7 @@ def train(
     callback: Callable[[dict], None] | None = None,
     check: PairCache | None = None,
     snapshot_every: int = 0,
+    overwrite: bool = False,
 ) -> TrainResult:
     """Train ``config`` on ``data`` into ``run_dir``; ``callback`` gets a dict after every step.
 
@@ -162,6 +163,7 @@ def train(
     max_seconds: stop (validate + checkpoint) after this long; must be > 0 (None: no limit).
     snapshot_every: also keep a checkpoint every this many steps as RUN_DIR/snapshots/step-NNNNNN.pt
     (0: none), for scoring the run against its training steps later (``bench/ar_curve.py``).
+    overwrite: replace a previous run in ``run_dir`` (refused without it or ``resume``: run_dir.begin).
 
     Rank 0 holds an advisory lock on RUN_DIR/.lock for the whole run, so a second run on the same
     folder fails at once, and removes the temp files a killed run left."""
@@ -170,7 +172,7 @@ def train(
         raise PoseregError(f"the time limit must be > 0 seconds, got {max_seconds}")
     if snapshot_every < 0:
         raise PoseregError(f"the snapshot interval must be ≥ 0 steps, got {snapshot_every}")
-    with claim(run_dir, resume) if dist_from_env().main else contextlib.nullcontext():
+    with claim(run_dir, resume, overwrite) if dist_from_env().main else contextlib.nullcontext():
         options = TrainOptions(device, resume, init, workers, max_seconds, callback, check, snapshot_every)
         return Trainer(data, config, run_dir, options).run()
 
