@@ -4,16 +4,18 @@
 :func:`export_dataset` runs a method over the targets of a BOP split and writes the results CSV:
 batched registration, clouds built by ``workers`` threads, whole images appended atomically (the
 CSV is rewritten through a temp file + rename, never left truncated), resumable per target (a sidecar
-JSON records what made the CSV and which targets are done), locked against a second writer, and a bad
-instance becomes a reported failure with no row rather than a crash.
+JSON records what made the CSV, the targets done and each row's fingerprint), locked against a second
+writer, and a bad instance becomes a reported failure with no row rather than a crash.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import statistics
 import time
+from collections import Counter
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -24,7 +26,7 @@ import numpy as np
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.detections import DetectionIndex, detection_mask
-from posereg.bop.results import read_results, write_results
+from posereg.bop.results import format_row, parse_results, read_text, write_results
 from posereg.bop.types import Estimate, ObjectModel, Target
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, clean_stale_temps, file_lock, write_json
@@ -121,6 +123,7 @@ class Failure:
     gt_index: int
     reason: str
     detection: int = -1  # the detection's index in its file, when the instance came from one
+    missing: str | None = None  # the input file that was missing: its target is retried on resume
 
 
 @dataclass
@@ -136,6 +139,8 @@ class ExportReport:
     failures: list[Failure] = field(default_factory=list)
     stage_seconds: dict[str, list[float]] = field(default_factory=dict)
     colour: bool = False  # the images' colour was handed to the method (export_dataset's ``colour``)
+    n_redone: int = 0  # targets recorded as done whose rows were gone from the CSV (resume): redone
+    n_waiting: int = 0  # targets that failed for a missing input file: not done, retried on the next run
 
     def median_ms(self) -> dict[str, float]:
         """Median milliseconds per instance for each stage, plus 'total'."""
@@ -263,7 +268,9 @@ def _prepare_image(
         rgb_path = dataset.colour_path(split, sid, im) if colour else None
         rgb = None if rgb_path is None else io.read_colour(rgb_path, depth.shape)  # (H, W, 3)
     except PoseregError as e:
-        prep.failures += [Failure(sid, im, t.obj_id, -1, str(e)) for t in targets]
+        depth_path = dataset.image_path(split, sid, im, "depth")
+        missing = None if depth_path.is_file() else str(depth_path)
+        prep.failures += [Failure(sid, im, t.obj_id, -1, str(e), missing=missing) for t in targets]
         return prep
     for t in targets:
         instances, missing = _masks(dataset, split, t, gts[im], infos, detections, depth.shape)
@@ -279,7 +286,10 @@ def _prepare_image(
                 )
                 prep.items.append((inst, y, time.perf_counter() - t0, View(depth, mask, cam.K, rgb)))
             except PoseregError as e:
-                prep.failures.append(Failure(sid, im, t.obj_id, inst.gt_index, str(e), inst.detection))
+                mask_path = dataset.mask_path(split, sid, im, inst.gt_index) if inst.gt_index >= 0 else None
+                missing = str(mask_path) if mask_path is not None and not mask_path.is_file() else None
+                fail = Failure(sid, im, t.obj_id, inst.gt_index, str(e), inst.detection, missing)
+                prep.failures.append(fail)
     return prep
 
 
@@ -373,13 +383,25 @@ def _run_identity(
     return json.loads(json.dumps(run, default=str))
 
 
-def _resume_state(out_csv: Path, run: dict) -> tuple[list[Estimate], set[tuple[int, int, int]]]:
-    """(rows kept, targets done) of an earlier run of the same ``run``; refuses a file made otherwise."""
-    kept = read_results(out_csv)
+Key = tuple[int, int, int]  # a target: (scene_id, im_id, obj_id)
+
+
+def row_digest(line: str) -> str:
+    """A results row's fingerprint, as the sidecar records it: its ids, score and pose as written (not its
+    time, which grows when a resumed run adds a target to the image)."""
+    return hashlib.sha256(",".join(line.strip().split(",")[:6]).encode()).hexdigest()[:16]
+
+
+def _resume_state(out_csv: Path, run: dict) -> tuple[list[Estimate], set[Key], int]:
+    """(rows kept, targets done, targets to redo) of an earlier run of the same ``run``; refuses a file made
+    otherwise, or holding a row that run did not write (edited, or replaced by another run's CSV). A target
+    recorded as done whose rows are gone from the CSV is redone."""
+    text = read_text(out_csv)
+    kept = parse_results(out_csv, text)
     side = sidecar_path(out_csv)
     if not side.is_file():
         if not kept:
-            return [], set()
+            return [], set(), 0
         raise input_error(
             out_csv,
             f"holds results but no {side.name} saying what made them; pass --no-resume to overwrite it "
@@ -397,9 +419,26 @@ def _resume_state(out_csv: Path, run: dict) -> tuple[list[Estimate], set[tuple[i
         )
     try:
         done = {(int(s), int(i), int(o)) for s, i, o in recorded.get("done", [])}
+        wrote = [((int(s), int(i), int(o)), str(d)) for s, i, o, d in recorded.get("rows", [])]
     except (TypeError, ValueError):
-        raise input_error(side, "done is not a list of [scene_id, im_id, obj_id]") from None
-    return kept, done | {(e.scene_id, e.im_id, e.obj_id) for e in kept}
+        raise input_error(side, "done / rows are not lists of [scene_id, im_id, obj_id(, digest)]") from None
+    if "rows" not in recorded:  # a record from before rows were fingerprinted: its rows are its targets
+        return kept, done | {(e.scene_id, e.im_id, e.obj_id) for e in kept}, 0
+    lines = [(n, ln) for n, ln in enumerate(text.lstrip("\ufeff").splitlines(), start=1) if ln.strip()][1:]
+    left = Counter(wrote)
+    for e, (n, line) in zip(kept, lines, strict=True):
+        key = ((e.scene_id, e.im_id, e.obj_id), row_digest(line))
+        if left[key] <= 0:
+            raise input_error(
+                out_csv,
+                f"row {n} (scene {e.scene_id} image {e.im_id} obj {e.obj_id}) is not one this run wrote "
+                f"({side.name}): the CSV was edited or replaced since; pass --no-resume to redo it or pick "
+                "another --out",
+            )
+        left[key] -= 1
+    lost = {target for (target, _), n in left.items() if n > 0} & done
+    done -= lost
+    return [e for e in kept if (e.scene_id, e.im_id, e.obj_id) in done], done, len(lost)
 
 
 def export_dataset(
@@ -455,8 +494,8 @@ def export_dataset(
     with file_lock(lock_path(out_csv), out_csv):
         for p in (out_csv, sidecar_path(out_csv)):
             clean_stale_temps(p)
-        kept, done = _resume_state(out_csv, run) if resume and out_csv.is_file() else ([], set())
-        return _export_locked(
+        kept, done, redone = _resume_state(out_csv, run) if resume and out_csv.is_file() else ([], set(), 0)
+        report = _export_locked(
             dataset,
             split,
             method,
@@ -474,6 +513,8 @@ def export_dataset(
             index,
             colour,
         )
+        report.n_redone = redone
+        return report
 
 
 def recorded_colour(out_csv: str | Path) -> bool | None:
@@ -534,8 +575,11 @@ def check_detections(index: DetectionIndex, dataset: BopDataset, split: str) -> 
             raise input_error(index.path, f"detection {k}: bad RLE ({e})") from None
 
 
-def _write_sidecar(out_csv: Path, run: dict, done: set[tuple[int, int, int]]) -> None:
-    write_json(sidecar_path(out_csv), {"run": run, "done": sorted(done)}, indent=1)
+def _write_sidecar(out_csv: Path, run: dict, done: set[Key], rows: list[Estimate]) -> None:
+    """The record: what made the CSV, the targets done, and each row's fingerprint (:func:`row_digest`), so
+    a resume finds rows deleted from the CSV, or rows it did not write."""
+    prints = [[e.scene_id, e.im_id, e.obj_id, row_digest(format_row(e))] for e in rows]
+    write_json(sidecar_path(out_csv), {"run": run, "done": sorted(done), "rows": prints}, indent=1)
 
 
 def _export_locked(
@@ -586,6 +630,7 @@ def _export_locked(
     n_done = 0
     try:
         for chunk in _chunks(iter(prepared), batch_size):
+            prior = set(done)  # what the record may say is done until this chunk's rows are in the CSV
             items = [it for p in chunk for it in p.items]
             results = _register(
                 method,
@@ -629,11 +674,14 @@ def _export_locked(
                     e.time = image_s
                 new_rows += rows
                 report.n_images += 1
-                done.update((t.scene_id, t.im_id, t.obj_id) for t in p.targets)
+                waiting = {(f.scene_id, f.im_id, f.obj_id) for f in p.failures if f.missing is not None}
+                report.n_waiting += len(waiting)
+                done.update(k for t in p.targets if (k := (t.scene_id, t.im_id, t.obj_id)) not in waiting)
             kept += new_rows
             report.n_rows += len(new_rows)
+            _write_sidecar(out_csv, run, prior, kept)  # the new rows' fingerprints before the rows
             write_results(out_csv, kept)  # whole images, atomically
-            _write_sidecar(out_csv, run, done)  # after the rows: a target marked done has its rows
+            _write_sidecar(out_csv, run, done, kept)  # after the rows: a target marked done has its rows
             for _ in chunk:
                 n_done += 1
                 if progress:
@@ -643,5 +691,5 @@ def _export_locked(
             pool.shutdown(cancel_futures=True)
     if not out_csv.is_file() or not sidecar_path(out_csv).is_file():
         write_results(out_csv, kept)  # nothing to do: still leave a valid (header-only) CSV
-        _write_sidecar(out_csv, run, done)
+        _write_sidecar(out_csv, run, done, kept)
     return report

@@ -40,7 +40,8 @@ def test_export_writes_a_valid_csv_reports_failures_and_resumes(tiny_root, tmp_p
     assert "median ms per instance" in text and "cloud" in text and "register" in text
     before = csv.read_text()
     assert main(args) == 0  # resume: every target is done (failed ones too), the CSV is unchanged
-    assert "4 done before (resumed)" in capsys.readouterr().out
+    # but for images 2 and 3, which miss a file (depth, mask): retried until it is there (issue 33)
+    assert "2 done before (resumed)" in capsys.readouterr().out
     assert csv.read_text() == before
 
 

@@ -3,10 +3,11 @@
     posereg bop-export --root BOP_ROOT --dataset DS --split test --method ransac+icp --out RESULTS.csv
         [--all] [--workers W] [--batch-size B] [--no-resume] [--checkpoint RUN_DIR/best.pt]
 
-Resumable: targets already done (RESULTS.csv.json records them, with the method, its options and the
-checkpoint's hash) are skipped, and a CSV made by another method or run is refused; the CSV is rewritten
-atomically after each batch of whole images, under a lock. Bad instances are reported as failures (no
-row), not errors.
+Resumable: targets already done (RESULTS.csv.json records them and each row's fingerprint, with the method,
+its options and the checkpoint's hash) are skipped, a CSV made by another method or run, or holding rows it
+did not write, is refused, and targets whose rows were deleted or whose input was missing are redone; the
+CSV is rewritten atomically after each batch of whole images, under a lock. Bad instances are reported as
+failures (no row), not errors.
 """
 
 from __future__ import annotations
@@ -194,6 +195,10 @@ def bop_export(
     summary.add_row("instances", f"{report.n_instances} attempted, {report.n_rows} rows written")
     summary.add_row("colour", "matched (rgb/ or gray/)" if report.colour else "not used (depth only)")
     summary.add_row("failures", str(len(report.failures)))
+    if report.n_redone:
+        summary.add_row("redone", f"{report.n_redone} targets whose rows were gone from the CSV")
+    if report.n_waiting:
+        summary.add_row("waiting", f"{report.n_waiting} targets miss an input file: retried on the next run")
     for reason, n in Counter(_reason_kind(f.reason) for f in report.failures).most_common(8):
         summary.add_row("", f"{n} × {reason}")
     console.print(summary)
