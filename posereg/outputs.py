@@ -11,6 +11,7 @@ from __future__ import annotations
 import fnmatch
 import json
 import os
+import re
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -65,12 +66,12 @@ def _is_split(d: Path) -> bool:
 def dataset_file(path: str | Path) -> Path | None:
     """The dataset ``path`` belongs to, if it is one of that dataset's own files: in a BOP root (a folder
     with models/), its top-level camera*.json, test_targets*.json and dataset_info*, its models folders'
-    obj_* and models_info.json, anything in a split's scene folders; in a models folder (holds
-    obj_NNNNNN.ply), its obj_* and models_info.json. None otherwise (a new models_info_symmetries.json is
-    not a dataset's own file)."""
+    obj_NNNNNN.* and models_info.json, anything in a split's scene folders; in a models folder (holds
+    obj_NNNNNN.ply), its obj_NNNNNN.* and models_info.json. None otherwise (a new file beside them, as
+    models_info_symmetries.json, is not a dataset's own file)."""
     p = _resolved(Path(path))
     name = p.name
-    model_file = fnmatch.fnmatch(name, "obj_*") or name == "models_info.json"
+    model_file = re.fullmatch(r"obj_\d+\.\w+", name) is not None or name == "models_info.json"
     if model_file and any(p.parent.glob("obj_[0-9]*.ply")):
         return p.parent
     for root in p.parents:

@@ -346,6 +346,23 @@ def test_a_dataset_file_is_refused_even_when_not_read(data, tmp_path, capsys):
         assert (target.read_bytes() if target.exists() else None) == blob
 
 
+def test_a_dataset_s_own_files_and_what_may_be_written_beside_them(data, tmp_path):
+    root = data["root"]
+    own = ["models/models_info.json", "models/obj_000002.ply", "test_targets_bop19.json"]
+    own += ["test/000000/scene_gt.json", "test/000000/depth/000009.png", "test/000000/new/x.json"]
+    for rel in own:
+        assert outputs.dataset_file(root / rel) is not None, rel
+    beside = [
+        "models/models_info_symmetries.json",
+        "models/obj_000001_pose.json",
+        "results.csv",
+        "test/r.csv",
+    ]
+    for rel in beside:  # symmetries' default output, a pose beside a mesh, results kept with the data
+        assert outputs.dataset_file(root / rel) is None, rel
+    assert outputs.dataset_file(tmp_path / "obj_000001.ply") is None  # no models folder there
+
+
 def test_overwrite_replaces_only_what_posereg_made(data, tmp_path, capsys):
     user = tmp_path / "mine"
     user.mkdir()
