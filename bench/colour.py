@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import statistics
 import sys
 import time
@@ -55,6 +56,15 @@ class BenchSet:
     all_instances: bool
 
 
+def _stale(out: Path, manifest: Path) -> None:
+    """Remove a set this bench generated before datasets carried posereg's marker (it holds the bench's
+    manifest), so generate_dataset's --overwrite, which replaces only marked folders, can rebuild it."""
+    from posereg import outputs
+
+    if manifest.is_file() and not outputs.is_marked(out):
+        shutil.rmtree(out)
+
+
 def synth_set(work: Path) -> BenchSet:
     """The generated RGB-D split, rebuilt when its manifest (the generator's arguments) differs."""
     from posereg.synth.writer import generate_dataset
@@ -62,6 +72,7 @@ def synth_set(work: Path) -> BenchSet:
     out = work / "synth-rgbd"
     manifest = out / "bench-manifest.json"
     if not (manifest.is_file() and json.loads(manifest.read_text()) == SYNTH):
+        _stale(out, manifest)
         generate_dataset(out, splits=("test",), overwrite=True, colour=True, **SYNTH)
         write_json(manifest, SYNTH)
     return BenchSet("synth", out, "test", False)
@@ -79,6 +90,7 @@ def clutter_set(work: Path) -> BenchSet | None:
     spec = {"images": CLUTTER["images"], "objects": list(CLUTTER_OBJECTS), "seed": CLUTTER["seed"]}
     manifest = out / "bench-manifest.json"
     if not (manifest.is_file() and json.loads(manifest.read_text()) == spec):
+        _stale(out, manifest)
         generate_dataset(
             out,
             models_dir=models,

@@ -419,3 +419,21 @@ def test_train_refuses_a_previous_run_unless_told(data, tmp_path, capsys):
     assert not (new / "snapshots").exists() and (new / "notes.txt").read_text() == "mine"
     again = (new / "metrics.jsonl").read_text().splitlines()
     assert [json.loads(r)["step"] for r in again] == [json.loads(r)["step"] for r in first.splitlines()]
+
+
+def test_the_bench_clears_only_its_own_sets_made_before_the_marker(tmp_path):
+    """bench.colour regenerates its sets with overwrite=True, which now needs posereg's marker: a set it made
+    before (its manifest inside, no marker) is removed for it; a marked set or a folder without the
+    bench's manifest is left to generate_dataset's rule."""
+    import bench.colour as bc
+
+    old, marked, user = tmp_path / "old", tmp_path / "marked", tmp_path / "user"
+    for d in (old, marked, user):
+        d.mkdir()
+        (d / "camera.json").write_text("{}")
+    for d in (old, marked):
+        (d / "bench-manifest.json").write_text("{}")
+    outputs.mark(marked, "synthetic BOP dataset")
+    for d in (old, marked, user):
+        bc._stale(d, d / "bench-manifest.json")
+    assert not old.exists() and (marked / "camera.json").is_file() and (user / "camera.json").is_file()
