@@ -408,6 +408,9 @@ def test_train_refuses_a_previous_run_unless_told(data, tmp_path, capsys):
     assert (run / "best.pt").read_bytes() == b"best" and (
         run / "metrics.jsonl"
     ).read_text() == '{"step": 10}\n'
+    bad = tmp_path / "bad"  # a run that cannot start leaves no (marked) folder behind
+    _refused(["train", "--data", tmp_path / "nope", "--preset", "tiny", "--out", bad], capsys, "not found")
+    assert not bad.exists()
     new = tmp_path / "new"
     assert main([str(a) for a in _train(data, new)]) == 0 and outputs.is_marked(new)
     first = (new / "metrics.jsonl").read_text()

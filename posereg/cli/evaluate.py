@@ -7,6 +7,7 @@ from typing import TYPE_CHECKING
 
 import typer
 
+from posereg import outputs
 from posereg.bop.results import read_text
 from posereg.cli.app import app, console, err_console, progress_bar
 from posereg.errors import PoseregError
@@ -136,8 +137,6 @@ def evaluate_cmd(
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")
     if draws < 0:
         raise PoseregError(f"--draws must be ≥ 0, got {draws}")
-    from posereg import outputs
-
     written = ("scores.json", "errors.csv", "*.png", "*/scores.json", "*/errors.csv")
     outputs.check(
         [

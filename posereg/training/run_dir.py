@@ -46,7 +46,7 @@ def previous_run(run_dir: Path) -> list[str]:
 def begin(run_dir: Path, resume: bool, overwrite: bool) -> None:
     """Check, before any data is read, that a run may start in ``run_dir``: a folder holding a previous run
     needs ``resume`` (with its last.pt) or ``overwrite``; ``overwrite`` deletes only the files a run writes
-    (:data:`CLEARED`), in a folder posereg marked as a run folder. A new or empty folder is marked."""
+    (:data:`CLEARED`), in a folder posereg marked as a run folder (:func:`claim` marks it)."""
     if resume and overwrite:
         raise input_error(run_dir, "--resume continues the run, --overwrite replaces it: give one")
     found = previous_run(run_dir)
@@ -69,17 +69,17 @@ def begin(run_dir: Path, resume: bool, overwrite: bool) -> None:
             f"--resume: no last.pt to continue from, but the folder holds a run ({', '.join(found)}); "
             "restore last.pt or pick another --out (nothing was changed)",
         )
-    if not run_dir.exists() or (run_dir.is_dir() and not any(run_dir.iterdir())):
-        check_writable(run_dir)
-        outputs.mark(run_dir, "training run")
 
 
 @contextlib.contextmanager
 def claim(run_dir: Path, resume: bool, overwrite: bool = False) -> Iterator[None]:
     """Rank 0's hold on a run folder for a whole run: writable, :func:`begin`'s checks, an advisory lock on
-    RUN_DIR/.lock (a second run on the folder fails at once), the temp files a killed run left removed."""
+    RUN_DIR/.lock (a second run on the folder fails at once), the temp files a killed run left removed, and
+    posereg's marker written when the folder holds nothing but what a run writes (a folder it made)."""
     begin(run_dir, resume, overwrite)
     check_writable(run_dir)
+    if all(p.name in (*CLEARED, ".lock", outputs.MARKER) for p in run_dir.iterdir()):
+        outputs.mark(run_dir, "training run")
     with file_lock(run_dir / ".lock", run_dir):
         for name in RUN_FILES:
             clean_stale_temps(run_dir / name)
