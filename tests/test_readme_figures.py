@@ -1,6 +1,6 @@
 """The README's measured figures come from committed files: every AR (0.ddd), millisecond and ratio figure
 of a paragraph appears in a file that paragraph names (BENCHMARKS.md, BENCHMARKS-eval.md,
-BENCHMARKS-colour.md, docs/EXPERIMENTS.md)."""
+BENCHMARKS-colour.md, BENCHMARKS-calibration.md, docs/EXPERIMENTS.md)."""
 
 from __future__ import annotations
 
@@ -14,6 +14,7 @@ SOURCES = {
     "BENCHMARKS.md": "BENCHMARKS.md",
     "BENCHMARKS-eval.md": "BENCHMARKS-eval.md",
     "BENCHMARKS-colour.md": "BENCHMARKS-colour.md",
+    "BENCHMARKS-calibration.md": "BENCHMARKS-calibration.md",
     "EXPERIMENTS": "docs/EXPERIMENTS.md",
 }
 FIGURE = re.compile(
@@ -51,6 +52,7 @@ def test_the_check_catches_a_figure_from_an_uncommitted_file():
         "BENCHMARKS.md": "| icp24+icp | 0.764 |\n128.4 ms",
         "BENCHMARKS-eval.md": "166 ms",
         "BENCHMARKS-colour.md": "",
+        "BENCHMARKS-calibration.md": "",
         "EXPERIMENTS": "",
     }
     assert figures_without_source("ICP reaches 0.764 in 128.4 ms (`BENCHMARKS.md`).", files) == []
