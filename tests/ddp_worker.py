@@ -1,5 +1,7 @@
 """One rank of tests/test_training_ddp.py, run under torchrun (gloo, CPU): rank 1 sees a non-finite loss
-at its second step, and (``stop`` mode) only rank 1 has a time limit. Writes OUT/rank{R}.json."""
+at its second step, and (``stop`` mode) only rank 1 has a time limit. Runs each MODE given, one after the
+other in the same process group (one launch: torchrun's start-up is most of the test's time), and writes
+OUT/MODE/rank{R}.json."""
 
 from __future__ import annotations
 
@@ -22,7 +24,7 @@ from posereg.training import (  # noqa: E402
 
 
 def main() -> None:
-    out, mode = Path(sys.argv[1]), sys.argv[2]
+    out, modes = Path(sys.argv[1]), sys.argv[2:]
     rank = int(os.environ["RANK"])
     compute_loss, calls = trainer.compute_loss, []
 
@@ -35,17 +37,19 @@ def main() -> None:
         return loss, extra
 
     trainer.compute_loss = poisoned
-    max_seconds = 1e-6 if mode == "stop" and rank == 1 else None
-    result = train(
-        make_cache(n_samples=8, n_target=96),
-        make_config("tiny", iterations=4, batch_size=2),
-        out / "run",
-        device="cpu",
-        max_seconds=max_seconds,
-    )
-    (out / f"rank{rank}.json").write_text(
-        json.dumps({"step": result.step, "skipped": result.skipped_steps, "train_steps": len(calls)})
-    )
+    for mode in modes:
+        calls.clear()
+        max_seconds = 1e-6 if mode == "stop" and rank == 1 else None
+        result = train(
+            make_cache(n_samples=8, n_target=96),
+            make_config("tiny", iterations=4, batch_size=2),
+            out / mode / "run",
+            device="cpu",
+            max_seconds=max_seconds,
+        )
+        (out / mode / f"rank{rank}.json").write_text(
+            json.dumps({"step": result.step, "skipped": result.skipped_steps, "train_steps": len(calls)})
+        )
 
 
 if __name__ == "__main__":
