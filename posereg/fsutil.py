@@ -1,7 +1,8 @@
 """Crash-safe file writes: write to a temporary file in the same folder, then rename.
 
 A reader never sees a half-written file, and a kill during a write leaves the previous
-version intact (``os.replace`` is atomic on POSIX within one filesystem).
+version intact (``os.replace`` is atomic on POSIX within one filesystem). The file gets the mode
+``open()`` would give it (0666 less the umask), not ``mkstemp``'s private 0600.
 """
 
 from __future__ import annotations
@@ -10,9 +11,26 @@ import contextlib
 import json
 import os
 import tempfile
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
+
+_UMASK_LOCK = threading.Lock()
+
+
+def umask() -> int:
+    """The process's current umask, read without changing it where Linux tells it (/proc)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    with _UMASK_LOCK:  # elsewhere: set and restore it (other threads' os.umask calls are serialised here)
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return mask
 
 
 @contextlib.contextmanager
@@ -23,6 +41,7 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     binary = "b" in mode
     try:
+        os.fchmod(fd, 0o666 & ~umask())  # a new file's mode, as open() gives it (mkstemp: 0600)
         with os.fdopen(fd, mode, encoding=None if binary else encoding) as f:
             yield f
             f.flush()
