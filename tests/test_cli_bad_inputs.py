@@ -1,13 +1,15 @@
-"""Bad input across the five commands, as a new user would give it: exit 2, one line naming the problem,
-no traceback, and nothing half-done (issue 24's matrix).
+"""Bad input across the six commands, as a new user would give it: exit 2, one line naming the problem,
+no traceback, and nothing half-done (issues 24 and 33's matrix).
 
 Each case builds its arguments from shared fixtures (a rendered register frame, the tiny BOP dataset of
-tests/test_pipeline.py, a tiny training cache) and the case's own tmp_path.
+tests/test_pipeline.py, a tiny training cache, broken meshes and caches) and the case's own tmp_path. Every
+file a case names (and every file under a folder it names, and under its tmp_path) keeps its bytes.
 """
 
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import shutil
 from collections.abc import Callable
@@ -36,7 +38,14 @@ def ctx(tmp_path_factory) -> dict[str, Path]:
     io.write_json(d / "cam.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
     io.write_json(d / "cam_noscale.json", {"0": {"cam_K": K.ravel().tolist()}})
     (d / "file").write_text("a regular file\n")
-    save_cache(d / "cache", make_cache(n_samples=10, n_target=96))
+    cache = make_cache(n_samples=10, n_target=96)
+    save_cache(d / "cache", cache)
+    cache.target[3, 7, 1] = np.nan  # one NaN point in sample 3
+    save_cache(d / "nan_cache", cache)
+    F_bad = F.copy()
+    F_bad[5, 1] = len(V) + 2  # face 5 names a vertex past the end
+    io.write_model_ply(d / "bad_faces" / "obj_000001.ply", V, F_bad)
+    io.write_model_ply(d / "zero_size" / "obj_000001.ply", np.zeros_like(V), F)  # every vertex at 0
     return {
         "dir": d,
         "depth": d / "depth.png",
@@ -47,6 +56,9 @@ def ctx(tmp_path_factory) -> dict[str, Path]:
         "file": d / "file",
         "root": write_tiny_bop(d / "tiny"),
         "cache": d / "cache",
+        "nan_cache": d / "nan_cache",
+        "bad_faces": d / "bad_faces",
+        "zero_size": d / "zero_size",
     }
 
 
@@ -74,12 +86,23 @@ def _csv(path: Path, rows: int = 1, encoding: str = "utf-8") -> Path:
     return path
 
 
-def _evaluate(c: dict, *extra) -> list:
-    return ["evaluate", *extra, "--root", c["root"], "--dataset", "tiny", "--metrics", "rot", "--draws", "0"]
+def _evaluate(c: dict, *extra, draws: str = "0") -> list:
+    return [
+        "evaluate",
+        *extra,
+        "--root",
+        c["root"],
+        "--dataset",
+        "tiny",
+        "--metrics",
+        "rot",
+        "--draws",
+        draws,
+    ]
 
 
-def _train(c: dict, out: Path, *extra) -> list:
-    return ["train", "--data", c["cache"], "--preset", "tiny", "--out", out, "--device", "cpu", *extra]
+def _train(c: dict, out: Path, *extra, data: str = "cache") -> list:
+    return ["train", "--data", c[data], "--preset", "tiny", "--out", out, "--device", "cpu", *extra]
 
 
 def _locked(lock: Path) -> Callable[[], None]:
@@ -160,6 +183,33 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
     ("reg-overlay-under-file", lambda c, t: _reg_cam(c, "--overlay", c["file"] / "o.png"), "is a file"),
     ("reg-out-is-folder", lambda c, t: _reg_cam(c, "--out", t), "is a folder"),
     ("reg-depth-scale-zero", lambda c, t: _reg_cam(c, "--depth-scale", "0"), "must be positive"),
+    (
+        "reg-face-index-out-of-range",
+        lambda c, t: [
+            "register",
+            c["depth"],
+            c["mask"],
+            c["bad_faces"] / "obj_000001.ply",
+            "--camera",
+            c["cam"],
+        ],
+        "1 face(s) name a vertex the mesh does not have (face 5:",
+    ),
+    (
+        "reg-checkpoint-is-text",
+        lambda c, t: _register(c, "--camera", f"{c['cam']}:0", "--checkpoint", c["file"]),
+        "file: not a posereg checkpoint (not a torch.save archive)",
+    ),
+    (
+        "reg-method-is-text",
+        lambda c, t: _register(c, "--camera", f"{c['cam']}:0", "--method", c["file"]),
+        "file: not a posereg checkpoint (not a torch.save archive)",
+    ),
+    (
+        "reg-seed-negative",
+        lambda c, t: _reg_cam(c, "--seed", "-1"),
+        "--seed must be an integer in 0..4294967295",
+    ),
     # bop-export
     ("export-out-under-file", lambda c, t: _export(c, c["file"] / "r.csv"), "is a file"),
     ("export-out-folder-is-file", lambda c, t: _export(c, f"{c['file']}/"), "is a file"),
@@ -175,7 +225,23 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         lambda c, t: _export(c, t / "r.csv", "--targets", _csv(t / "t.json", encoding="utf-16")),
         "invalid JSON",
     ),
+    (
+        "export-seed-negative",
+        lambda c, t: _export(c, t / "r.csv", "--seed", "-1"),
+        "--seed must be an integer",
+    ),
     # evaluate
+    (
+        "eval-seed-negative",
+        lambda c, t: _evaluate(c, _csv(t / "r.csv"), "--seed", "-1", draws="100"),
+        "--seed must be an integer in 0..4294967295, got -1",
+    ),
+    (
+        "eval-draws-huge",
+        lambda c, t: _evaluate(c, _csv(t / "r.csv"), draws="100000000"),
+        "--draws must be 0 (no interval) or in 100..20000, got 100000000",
+    ),
+    ("eval-draws-one", lambda c, t: _evaluate(c, _csv(t / "r.csv"), draws="1"), "in 100..20000, got 1"),
     ("eval-utf16", lambda c, t: _evaluate(c, _csv(t / "r.csv", encoding="utf-16")), "not UTF-8"),
     (
         "eval-second-utf16",
@@ -207,6 +273,16 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         "no last.pt to continue from",
     ),
     ("train-out-under-file", lambda c, t: _train(c, c["file"] / "run"), "not writable"),
+    (
+        "train-seed-negative",
+        lambda c, t: _train(c, t / "run", "--seed", "-1"),
+        "--seed must be an integer in",
+    ),
+    (
+        "train-cache-nan-point",
+        lambda c, t: _train(c, t / "run", data="nan_cache"),
+        "nan_cache/samples.npz: target holds non-finite numbers (1 of 10 rows, first 3)",
+    ),
     # prepare
     (
         "prepare-out-under-file",
@@ -228,6 +304,14 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         lambda c, t: ["prepare", "lm", "--root", t / "nope"],
         "dataset root not found",
     ),
+    ("prepare-seed-too-large", lambda c, t: ["prepare", "synth", "--seed", str(2**32)], "--seed must be"),
+    # symmetries
+    ("symmetries-zero-size-mesh", lambda c, t: ["symmetries", c["zero_size"]], "mesh has zero size"),
+    (
+        "symmetries-face-index-out-of-range",
+        lambda c, t: ["symmetries", c["bad_faces"]],
+        "obj_000001.ply: 1 face(s) name a vertex the mesh does not have",
+    ),
 ]
 
 
@@ -239,23 +323,35 @@ def _error_line(capsys) -> str:
     return err
 
 
+def _input_digests(argv: list[str], tmp: Path) -> dict[Path, str]:
+    """SHA-256 of every file the case names (``FILE:ID`` too), under a folder it names, or under ``tmp``."""
+    named = [Path(a.rsplit(":", 1)[0]) if ":" in a else Path(a) for a in argv]
+    files = set()
+    for p in [*named, tmp]:
+        if p.is_file():
+            files.add(p)
+        elif p.is_dir():
+            files.update(q for q in p.rglob("*") if q.is_file())
+    return {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in sorted(files)}
+
+
 @pytest.mark.parametrize("build, expected", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
 def test_bad_input_is_one_line_and_exit_2(ctx, tmp_path, capsys, build, expected):
     argv = [str(a) for a in build(ctx, tmp_path)]
-    before = {p: p.read_bytes() for p in tmp_path.rglob("*") if p.is_file()}
+    before = _input_digests(argv, tmp_path)
     rc = main(argv)
     err = _error_line(capsys)
     assert rc == 2, err
     assert expected in err
-    for p, data in before.items():  # nothing the user had is changed or removed
-        assert p.read_bytes() == data, p
+    after = _input_digests(argv, tmp_path)
+    assert {p: after.get(p) for p in before} == before  # nothing the user had is changed or removed
 
 
 def test_the_matrix_covers_every_command():
     prefixes = {"reg": "register", "export": "bop-export", "eval": "evaluate", "train": "train"}
     commands = {prefixes.get(name.split("-")[0], name.split("-")[0]) for name, _, _ in CASES}
-    assert commands == {"prepare", "train", "register", "evaluate", "bop-export"}
-    assert len(CASES) >= 25
+    assert commands == {"prepare", "train", "register", "evaluate", "bop-export", "symmetries"}
+    assert len(CASES) >= 40
 
 
 def test_export_onto_a_locked_csv_is_refused(ctx, tmp_path, capsys):
@@ -278,3 +374,4 @@ def test_train_on_a_locked_run_folder_is_refused(ctx, tmp_path, capsys):
         release()
     assert rc == 2 and "in use by another posereg process" in _error_line(capsys)
     assert not (tmp_path / "run" / "last.pt").exists()
+

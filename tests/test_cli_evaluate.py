@@ -207,7 +207,7 @@ def test_ar_intervals_and_paired_difference(tmp_path, capsys):
     assert main(["evaluate", str(exact), "--root", root, "--draws", "0"]) == 0
     assert "interval" not in capsys.readouterr().out
     assert main(["evaluate", str(exact), "--root", root, "--draws", "-1"]) == 2
-    assert "--draws must be ≥ 0" in capsys.readouterr().err
+    assert "--draws must be 0 (no interval) or in 100..20000, got -1" in capsys.readouterr().err
 
 
 @needs_lmo

@@ -142,8 +142,11 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
         raise input_error(path, "not a triangle mesh (no faces)")
     if not np.all(np.isfinite(vertices)):
         raise input_error(path, "mesh has non-finite vertices")
+    _check_faces(path, faces, len(vertices))
     from posereg.geometry.transforms import diameter_of
 
+    if not diameter_of(vertices) > 0:
+        raise input_error(path, "mesh has zero size (all its vertices coincide)")
     if info is None:
         info = {"diameter": diameter_of(vertices), "symmetries_discrete": [], "symmetries_continuous": []}
     else:
@@ -158,6 +161,20 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
         path=path,
         colour=_mesh_colour(path, mesh),
     )
+
+
+def _check_faces(path: Path, faces: np.ndarray, n_vertices: int) -> None:
+    """Every face (F, 3) names three vertices of the mesh (a PLY may list an index past its vertices)."""
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise input_error(path, f"faces of shape {faces.shape}, expected triangles (F, 3)")
+    bad = np.flatnonzero(((faces < 0) | (faces >= n_vertices)).any(axis=1))
+    if len(bad):
+        f = int(bad[0])
+        raise input_error(
+            path,
+            f"{len(bad)} face(s) name a vertex the mesh does not have (face {f}: {faces[f].tolist()}, "
+            f"vertices 0..{n_vertices - 1})",
+        )
 
 
 def _mesh_colour(path: Path, mesh: Any):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import typer
 from rich.console import Console
 from rich.progress import (
@@ -22,6 +24,22 @@ app = typer.Typer(
 )
 console = Console()
 err_console = Console(stderr=True)
+
+SEED_MAX = 2**32 - 1  # numpy's and torch's seeds are unsigned; one range for every command
+
+
+def _check_seed(value: int | None) -> int | None:
+    from posereg.errors import PoseregError
+
+    if value is not None and not 0 <= value <= SEED_MAX:
+        raise PoseregError(f"--seed must be an integer in 0..{SEED_MAX}, got {value}")
+    return value
+
+
+def seed_option(help: str) -> Any:
+    """Every command's ``--seed`` (for ``Annotated[int, seed_option(...)] = 0``): a negative or too large
+    seed is one line, before any work, not numpy's traceback at the first draw."""
+    return typer.Option("--seed", help=help, callback=_check_seed)
 
 
 def progress_bar(label: str, *, info: bool = False, remaining: bool = False, **kw) -> Progress:

@@ -3,16 +3,16 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from posereg import outputs
 from posereg.bop.results import read_text
-from posereg.cli.app import app, console, err_console, progress_bar
+from posereg.cli.app import app, console, err_console, progress_bar, seed_option
 from posereg.errors import PoseregError
 from posereg.fsutil import check_output_dir
-from posereg.metrics.bootstrap import DRAWS, Interval, ar_difference, ar_interval
+from posereg.metrics.bootstrap import DRAWS, DRAWS_RANGE, Interval, ar_difference, ar_interval
 from posereg.metrics.protocol import ALL_METRICS, BOP_METRICS
 
 if TYPE_CHECKING:
@@ -124,7 +124,7 @@ def evaluate_cmd(
         help="Bootstrap resamples of the test images for AR's 95 % interval, and for each method's paired "
         "difference from the first (0: none).",
     ),
-    seed: int = typer.Option(0, "--seed", help="Seed of the bootstrap resamples."),
+    seed: Annotated[int, seed_option("Seed of the bootstrap resamples.")] = 0,
 ) -> int:
     """Score pose estimates with the BOP 2019 protocol (headless VSD) and the paper's extras."""
     from posereg.bop.dataset import BopDataset
@@ -135,8 +135,9 @@ def evaluate_cmd(
     names = _parse_metrics(metrics)
     if workers < 1:
         raise PoseregError(f"--workers must be ≥ 1, got {workers}")
-    if draws < 0:
-        raise PoseregError(f"--draws must be ≥ 0, got {draws}")
+    lo, hi = DRAWS_RANGE
+    if draws != 0 and not lo <= draws <= hi:
+        raise PoseregError(f"--draws must be 0 (no interval) or in {lo}..{hi}, got {draws}")
     written = ("scores.json", "errors.csv", "*.png", "*/scores.json", "*/errors.csv")
     outputs.check(
         [

@@ -11,6 +11,7 @@ from typing import Annotated
 
 import typer
 
+from posereg.cli.app import seed_option
 from posereg.methods.base import RegistrationMethod
 from posereg.methods.config import VerifyConfig
 from posereg.methods.registry import ICP_SUFFIX, METHODS
@@ -88,7 +89,7 @@ UseColour = Annotated[
         "colour (--rgb; bop-export: the split's rgb/ or gray/), and try the turns depth cannot tell apart.",
     ),
 ]
-Seed = Annotated[int, typer.Option("--seed", help="Seed of the cloud sampling and RANSAC.")]
+Seed = Annotated[int, seed_option("Seed of the cloud sampling and RANSAC.")]
 
 
 def checkpoint_inputs(method: str, checkpoint: Path | None) -> list[tuple[str, Path | None]]:

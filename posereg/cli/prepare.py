@@ -13,13 +13,14 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Annotated
 
 import typer
 from rich.progress import Progress
 from rich.table import Table
 
 from posereg import outputs
-from posereg.cli.app import app, console, progress_bar
+from posereg.cli.app import app, console, progress_bar, seed_option
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
 
@@ -157,7 +158,7 @@ def prepare(
         help="cache folder (default work/cache/DATASET-SPLIT); synth without --root: dataset",
     ),
     workers: int | None = typer.Option(None, "--workers", help="processes over images (default 1)"),
-    seed: int = typer.Option(0, "--seed", help="seed of every random draw"),
+    seed: Annotated[int, seed_option("seed of every random draw")] = 0,
     n_source: int | None = typer.Option(None, "--n-source", help="source points M (default 1024)"),
     n_target: int | None = typer.Option(None, "--n-target", help="target points N (default 768)"),
     voxel: float | None = typer.Option(None, "--voxel", help="voxel size in mm (default 14.142)"),
@@ -194,8 +195,6 @@ def prepare(
 
     if dataset not in PRESETS:
         raise PoseregError(f"unknown dataset '{dataset}' (known: {', '.join(PRESETS)})")
-    if seed < 0:
-        raise PoseregError(f"--seed must be >= 0, got {seed}")
     cache_opts = (split, workers, n_source, n_target, voxel, max_images)
     if dataset == "synth" and root is None:
         given = [n for n, v in zip(_CACHE_ONLY, cache_opts, strict=True) if v is not None]

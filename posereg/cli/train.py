@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
 
 from posereg import outputs
-from posereg.cli.app import app, console, progress_bar
+from posereg.cli.app import app, console, progress_bar, seed_option
 from posereg.errors import input_error
 
 if TYPE_CHECKING:
@@ -168,7 +168,7 @@ def train(
         help="The rotation curriculum's first angle, degrees (with --init: the preset's end, no ramp).",
     ),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when present) | cpu | cuda."),
-    seed: int = typer.Option(0, "--seed", help="Seed (weights, data stream, validation split)."),
+    seed: Annotated[int, seed_option("Seed (weights, data stream, validation split).")] = 0,
     resume: bool = typer.Option(False, "--resume", help="Continue the run in --out from last.pt."),
     overwrite: bool = typer.Option(
         False,

@@ -118,4 +118,13 @@ def load_cache(path: str | Path) -> PairCache:
     missing = set(np.unique(arrays["obj_id"]).tolist()) - set(pools)
     if missing:
         raise input_error(path / "samples.npz", f"no source pool for objects {sorted(missing)}")
+    named = {**arrays, **{f"source_pool_{o}": p for o, p in pools.items()}}
+    for k, a in named.items():  # a NaN point would train on NaN losses (or crash a kernel) far from here
+        bad = ~np.isfinite(a).all(axis=tuple(range(1, a.ndim))) if a.dtype.kind == "f" else None
+        if bad is not None and bad.any():
+            raise input_error(
+                path / "samples.npz",
+                f"{k} holds non-finite numbers ({int(bad.sum())} of {len(a)} rows, first "
+                f"{int(np.argmax(bad))}); re-run `posereg prepare`",
+            )
     return PairCache(**arrays, source_pools=pools, meta=meta)

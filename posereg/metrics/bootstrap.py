@@ -24,6 +24,9 @@ if TYPE_CHECKING:
     from posereg.metrics.evaluate import Scores
 
 DRAWS = 2000  # resamples: enough that the interval's ends barely move between seeds
+# --draws' range: fewer leave a 95 % interval's 2.5 % tails a handful of draws; more cost (draws, images)
+# floats (20000 × 1000 images: 160 MB) and move the ends no further
+DRAWS_RANGE = (100, 20000)
 LEVEL = 0.95
 
 

@@ -47,6 +47,8 @@ def read_checkpoint(path: str | Path) -> dict:
     path = Path(path)
     if not path.is_file():
         raise input_error(path, "checkpoint not found")
+    if not zipfile.is_zipfile(path):  # torch.save's format; torch's legacy reader crashes on other files
+        raise input_error(path, "not a posereg checkpoint (not a torch.save archive)")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
