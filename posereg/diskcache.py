@@ -3,7 +3,8 @@
 Entries are ``.npz`` files named by a hash of (kind, the model's mesh content, the preparation's
 parameters) in the cache folder: ``$POSEREG_CACHE_DIR``, else ``$XDG_CACHE_HOME/posereg``, else
 ``~/.cache/posereg``. Writes go to a temporary file and are renamed into place, so concurrent runs never
-read a half-written entry (the last writer wins with identical content). An unreadable entry is rebuilt.
+read a half-written entry (the last writer wins with identical content). An entry that cannot be read, or
+whose arrays are not the ones asked for (names, shapes, finite numbers), is a miss: rebuilt and written over.
 ``POSEREG_CACHE_DIR=off`` disables the cache.
 """
 
@@ -51,17 +52,38 @@ def _path(folder: Path, kind: str, mesh: str, params: tuple) -> Path:
     return folder / f"{kind}-{key}.npz"
 
 
-def load(kind: str, mesh: str, params: tuple) -> dict[str, np.ndarray] | None:
-    """The arrays stored for (kind, mesh, params), or None (absent, disabled or unreadable)."""
+Shape = tuple[int | str | None, ...]  # per axis: its size, a name all arrays agree on, or None (any)
+
+
+def load(kind: str, mesh: str, params: tuple, expect: dict[str, Shape]) -> dict[str, np.ndarray] | None:
+    """The arrays stored for (kind, mesh, params), or None: absent, disabled, unreadable, or not exactly the
+    arrays ``expect`` names with its shapes and finite values (a stale or damaged entry is a miss)."""
     folder = cache_folder()
     if folder is None:
         return None
     path = _path(folder, kind, mesh, params)
     try:
         with np.load(path, allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         return None
+    return arrays if _fits(arrays, expect) else None
+
+
+def _fits(arrays: dict[str, np.ndarray], expect: dict[str, Shape]) -> bool:
+    if set(arrays) != set(expect):
+        return False
+    sizes: dict[str, int] = {}
+    for k, shape in expect.items():
+        a = arrays[k]
+        if a.ndim != len(shape) or a.dtype.kind not in "biuf" or not np.all(np.isfinite(a)):
+            return False
+        for n, want in zip(a.shape, shape, strict=True):
+            if isinstance(want, str):
+                want = sizes.setdefault(want, n)
+            if want is not None and n != want:
+                return False
+    return True
 
 
 def save(kind: str, mesh: str, params: tuple, arrays: dict[str, np.ndarray]) -> None:

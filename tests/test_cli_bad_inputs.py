@@ -375,3 +375,69 @@ def test_train_on_a_locked_run_folder_is_refused(ctx, tmp_path, capsys):
     assert rc == 2 and "in use by another posereg process" in _error_line(capsys)
     assert not (tmp_path / "run" / "last.pt").exists()
 
+
+def _rename(arrays: dict) -> dict:
+    return {f"old_{k}": v for k, v in arrays.items()}  # an entry of another layout: its keys differ
+
+
+def _nan_point(arrays: dict) -> dict:
+    if "points" not in arrays:
+        return arrays
+    points = arrays["points"].copy()
+    points[0, 0] = np.nan
+    return {**arrays, "points": points}
+
+
+def _table_past_end(arrays: dict) -> dict:
+    return {k: v + 10**6 if k == "table" else v for k, v in arrays.items()}  # cells naming no sample
+
+
+def _normals_short(arrays: dict) -> dict:
+    return {k: v[:-1] if k == "normals" else v for k, v in arrays.items()}  # one normal fewer than points
+
+
+@pytest.mark.parametrize("damage", [_rename, _nan_point, _table_past_end, _normals_short])
+def test_a_damaged_disk_cache_entry_is_a_miss_and_rebuilt(ctx, tmp_path, monkeypatch, capsys, damage):
+    """register on a cache whose entries were damaged gives the clean run's pose and rewrites them."""
+    from posereg import diskcache
+
+    monkeypatch.setenv(diskcache.ENV, str(tmp_path / "dc"))
+    argv = [str(a) for a in _register(ctx, "--camera", f"{ctx['cam']}:0", "--method", "icp", "--out")]
+    assert main([*argv, str(tmp_path / "clean.json")]) == 0
+    entries = sorted((tmp_path / "dc").glob("*.npz"))
+    assert {e.name.split("-")[0] for e in entries} == {"surface", "grid"}
+    good = {e: dict(np.load(e)) for e in entries}
+    damaged = []
+    for e, arrays in good.items():
+        broken = damage(arrays)
+        if broken is not arrays:
+            with open(e, "wb") as f:
+                np.savez(f, **broken)
+            damaged.append(e)
+    assert damaged
+    rc = main([*argv, str(tmp_path / "again.json")])
+    assert rc == 0, capsys.readouterr().err
+    clean, again = (json.loads((tmp_path / n).read_text()) for n in ("clean.json", "again.json"))
+    assert (again["R"], again["t"], again["score"]) == (clean["R"], clean["t"], clean["score"])
+    for e in damaged:  # rebuilt and written over: the entry holds the clean run's arrays again
+        now = dict(np.load(e))
+        assert now.keys() == good[e].keys()
+        for k in now:
+            np.testing.assert_array_equal(now[k], good[e][k])
+
+
+def test_a_damaged_symmetries_entry_is_a_miss(tmp_path, monkeypatch):
+    """The found-symmetries entry (methods/turns.py) is checked by the same rule: keys, shapes, finite."""
+    from posereg import diskcache
+    from posereg.methods import turns
+
+    monkeypatch.setenv(diskcache.ENV, str(tmp_path))
+    good = {"continuous": np.zeros((1, 6)), "discrete": np.zeros((2, 4, 4))}
+    for arrays, hit in [
+        (good, True),
+        ({"continuous": good["continuous"]}, False),
+        ({**good, "discrete": np.zeros((2, 16))}, False),
+        ({**good, "continuous": np.full((1, 6), np.nan)}, False),
+    ]:
+        diskcache.save("symmetries", "m", turns._SPEC, arrays)
+        assert (diskcache.load("symmetries", "m", turns._SPEC, turns.ARRAYS) is not None) == hit

@@ -49,4 +49,7 @@ def test_the_key_is_the_mesh_content_and_bad_entries_are_rebuilt(model, tmp_path
     monkeypatch.setattr(surface, "surface_cloud", _fail)  # the bad entry was written over with a good one
     np.testing.assert_array_equal(np.asarray(surface.SurfaceCache().get(model).points), built)
     monkeypatch.setenv(diskcache.ENV, "off")
-    assert diskcache.cache_folder() is None and diskcache.load("surface", "x", ()) is None
+    assert (
+        diskcache.cache_folder() is None
+        and diskcache.load("surface", "x", (), surface.SURFACE_ARRAYS) is None
+    )

@@ -87,7 +87,9 @@ class SurfaceGrid:
         extent = self.samples.max(0) + margin_mm - self.lo  # (3,)
         self.cell = float(np.cbrt(np.prod(extent) / max_cells))  # cell edge, mm
         self.shape = np.maximum(np.ceil(extent / self.cell).astype(np.int64), 1)  # (3,) cells per axis
-        if table is not None and len(table) == int(np.prod(self.shape)):
+        self.reused = table is not None and len(table) == int(np.prod(self.shape))
+        self.reused = self.reused and int(table.min()) >= 0 and int(table.max()) < len(self.samples)
+        if self.reused:  # a table of these samples: every cell names one of them
             self.table = np.asarray(table, np.int64)
             return
         axes = [self.lo[i] + self.cell * (np.arange(self.shape[i]) + 0.5) for i in range(3)]
@@ -110,6 +112,9 @@ class SurfaceGrid:
         """points (..., 3) model frame → looked-up samples (..., 3) and their distances (...), mm."""
         idx, d = self.lookup(points)
         return self.samples[idx], d
+
+
+SURFACE_ARRAYS: dict[str, diskcache.Shape] = {"points": ("n", 3), "normals": ("n", 3)}  # a disk entry
 
 
 class SurfaceCache:
@@ -135,7 +140,7 @@ class SurfaceCache:
             p = self.params
             voxel = p.voxel_rel * model.diameter
             spec = (p.n_samples, p.seed, float(voxel))
-            stored = diskcache.load("surface", self._mesh(model), spec)
+            stored = diskcache.load("surface", self._mesh(model), spec, SURFACE_ARRAYS)
             if stored is not None:
                 pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(stored["points"]))
                 pcd.normals = o3d.utility.Vector3dVector(stored["normals"])
@@ -160,9 +165,9 @@ class SurfaceCache:
             points = np.asarray(self.get(model).points)
             p = self.params
             spec = (p.n_samples, p.seed, float(p.voxel_rel * model.diameter), float(margin_mm))
-            stored = diskcache.load("grid", self._mesh(model), spec)
+            stored = diskcache.load("grid", self._mesh(model), spec, {"table": (None,)})
             grid = SurfaceGrid(points, margin_mm, table=None if stored is None else stored["table"])
-            if stored is None:
+            if not grid.reused:
                 diskcache.save("grid", self._mesh(model), spec, {"table": grid.table.astype(np.int32)})
             self._grid[key] = grid
         return self._grid[key]

@@ -27,11 +27,14 @@ def about(axis: np.ndarray, point: np.ndarray, rad: float) -> np.ndarray:
     return S
 
 
+ARRAYS: dict[str, diskcache.Shape] = {"continuous": (None, 6), "discrete": (None, 4, 4)}  # a disk entry
+
+
 def found_symmetries(model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
     """Continuous axes (C, 6) [axis, point] and discrete symmetries (D, 4, 4) of the mesh, as
     :func:`~posereg.geometry.symmetry.find_symmetries` finds them (once per mesh; kept on disk)."""
     mesh = diskcache.mesh_hash(model.vertices, model.faces)
-    stored = diskcache.load("symmetries", mesh, _SPEC)
+    stored = diskcache.load("symmetries", mesh, _SPEC, ARRAYS)
     if stored is not None:
         return stored["continuous"].reshape(-1, 6), stored["discrete"].reshape(-1, 4, 4)
     from posereg.geometry.symmetry import find_symmetries
