@@ -122,6 +122,18 @@ def _units_root(c: dict, tmp: Path) -> Path:
     return root
 
 
+def _targets(path: Path, im_id: int = 0, inst_count: int = 1, scene_id: int = 0) -> Path:
+    path.write_text(
+        json.dumps([{"scene_id": scene_id, "im_id": im_id, "obj_id": 1, "inst_count": inst_count}])
+    )
+    return path
+
+
+def _renamed_root(c: dict, tmp: Path, name: str) -> Path:
+    """The tiny root (LM's camera) in a folder named like another dataset."""
+    return Path(shutil.copytree(c["root"], tmp / name))
+
+
 def _other_run(c: dict, tmp: Path) -> Path:
     """A CSV with its record saying another method made it."""
     out = _csv(tmp / "r.csv")
@@ -205,6 +217,7 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         lambda c, t: _register(c, "--camera", f"{c['cam']}:0", "--method", c["file"]),
         "file: not a posereg checkpoint (not a torch.save archive)",
     ),
+    ("reg-device-for-classical", lambda c, t: _reg_cam(c, "--device", "cpu"), "device apply only to learned"),
     (
         "reg-seed-negative",
         lambda c, t: _reg_cam(c, "--seed", "-1"),
@@ -226,6 +239,44 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         "invalid JSON",
     ),
     (
+        "export-targets-inst-count-0",
+        lambda c, t: _export(c, t / "r.csv", "--targets", _targets(t / "t.json", inst_count=0)),
+        "t.json: target 0 (scene 0, image 0, obj 1): inst_count 0, must be ≥ 1",
+    ),
+    (
+        "export-targets-missing-image",
+        lambda c, t: _export(c, t / "r.csv", "--targets", _targets(t / "t.json", im_id=99)),
+        "t.json: scene 0 image 99: no such image (",
+    ),
+    (
+        "export-targets-missing-scene",
+        lambda c, t: _export(c, t / "r.csv", "--targets", _targets(t / "t.json", scene_id=5)),
+        "t.json: scene 5 image 0: no scene folder",
+    ),
+    (
+        "export-all-with-targets",
+        lambda c, t: _export(c, t / "r.csv", "--all", "--targets", _targets(t / "t.json")),
+        "--targets: does not apply with --all",
+    ),
+    (
+        "export-device-for-classical",
+        lambda c, t: _export(c, t / "r.csv", "--device", "cpu"),
+        "option(s) device apply only to learned methods",
+    ),
+    (
+        "export-preset-contradicted",
+        lambda c, t: [
+            "bop-export",
+            "--root",
+            _renamed_root(c, t, "ycbv"),
+            "--method",
+            "icp",
+            "--out",
+            t / "r.csv",
+        ],
+        "does not match the ycbv preset's (1066.78, 1067.49) that the folder name 'ycbv' chose",
+    ),
+    (
         "export-seed-negative",
         lambda c, t: _export(c, t / "r.csv", "--seed", "-1"),
         "--seed must be an integer",
@@ -240,6 +291,28 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
         "eval-draws-huge",
         lambda c, t: _evaluate(c, _csv(t / "r.csv"), draws="100000000"),
         "--draws must be 0 (no interval) or in 100..20000, got 100000000",
+    ),
+    (
+        "eval-targets-inst-count-0",
+        lambda c, t: _evaluate(c, _csv(t / "r.csv"), "--targets", _targets(t / "t.json", inst_count=0)),
+        "t.json: target 0 (scene 0, image 0, obj 1): inst_count 0, must be ≥ 1",
+    ),
+    (
+        "eval-targets-missing-image",
+        lambda c, t: _evaluate(c, _csv(t / "r.csv"), "--targets", _targets(t / "t.json", im_id=99)),
+        "t.json: scene 0 image 99: no such image (",
+    ),
+    (
+        "eval-preset-contradicted",
+        lambda c, t: [
+            "evaluate",
+            _csv(t / "r.csv"),
+            "--root",
+            _renamed_root(c, t, "tudl"),
+            "--metrics",
+            "rot",
+        ],
+        "does not match the tudl preset's (515, 515) that the folder name 'tudl' chose",
     ),
     ("eval-draws-one", lambda c, t: _evaluate(c, _csv(t / "r.csv"), draws="1"), "in 100..20000, got 1"),
     ("eval-utf16", lambda c, t: _evaluate(c, _csv(t / "r.csv", encoding="utf-16")), "not UTF-8"),
@@ -441,3 +514,24 @@ def test_a_damaged_symmetries_entry_is_a_miss(tmp_path, monkeypatch):
     ]:
         diskcache.save("symmetries", "m", turns._SPEC, arrays)
         assert (diskcache.load("symmetries", "m", turns._SPEC, turns.ARRAYS) is not None) == hit
+
+
+@pytest.mark.parametrize(
+    "name, dataset, note",
+    [
+        (
+            "lm",
+            None,
+            "dataset lm (from the folder name {root}): its preset (test split 'test', masks eroded)",
+        ),
+        ("ycbv", "tiny", "dataset tiny (--dataset): no preset of that name, generic BOP settings"),
+        ("tiny", None, "dataset tiny (from the folder name {root}): no preset of that name"),
+    ],
+)
+def test_export_says_which_preset_it_uses_and_why(ctx, tmp_path, capsys, name, dataset, note):
+    """A folder named lm whose camera is LM's is read as LM (eroded masks), and the run says so; --dataset
+    overrides the name (the ycbv folder's LM camera is then not checked)."""
+    root = _renamed_root(ctx, tmp_path, name)
+    argv = ["bop-export", "--root", str(root), "--method", "icp", "--out", str(tmp_path / "r.csv")]
+    assert main(argv + (["--dataset", dataset] if dataset else [])) == 0
+    assert note.format(root=root) in capsys.readouterr().out.splitlines()[0]

@@ -205,7 +205,7 @@ def test_ar_intervals_and_paired_difference(tmp_path, capsys):
     d = s["intervals"]["ar_minus_exact"]
     assert d["value"] == pytest.approx(s["scores"]["ar"] - 1.0) and d["low"] < d["value"] < 0 == d["high"]
     assert main(["evaluate", str(exact), "--root", root, "--draws", "0"]) == 0
-    assert "interval" not in capsys.readouterr().out
+    assert "95 % interval" not in capsys.readouterr().out  # (the root path, printed, holds "interval")
     assert main(["evaluate", str(exact), "--root", root, "--draws", "-1"]) == 2
     assert "--draws must be 0 (no interval) or in 100..20000, got -1" in capsys.readouterr().err
 

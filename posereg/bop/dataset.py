@@ -47,6 +47,11 @@ PRESETS: dict[str, DatasetPreset] = {
 }
 
 
+# How far a scene camera's focal length may be from its preset's: YCB-V's two cameras differ by 1 %, the
+# presets' cameras by 11 % (TUD-L against LM) and more
+PRESET_FOCAL_TOL = 0.05
+
+
 def get_preset(name: str) -> DatasetPreset:
     """Preset by dataset name (unknown names get a generic BOP preset with a 'test' split)."""
     return PRESETS.get(name, DatasetPreset(name, "test", ("train",)))
@@ -62,8 +67,40 @@ class BopDataset:
         if not self.root.is_dir():
             raise input_error(self.root, "dataset root not found")
         self.name = name or self.root.name
+        self.name_guessed = name is None  # the preset follows the folder's name: check it against the data
         self.preset = get_preset(self.name)
         self.models_info_path = Path(models_info) if models_info is not None else None
+
+    def preset_note(self, split: str | None = None) -> str:
+        """Which preset is used and why, as one line. A preset guessed from the folder's name is refused
+        when the split's first scene camera contradicts it (a focal length off the preset's)."""
+        p = self.preset
+        why = f"from the folder name {self.root}" if self.name_guessed else "--dataset"
+        masks = "eroded" if p.erode_mask else "not eroded"
+        if p.name not in PRESETS:
+            return (
+                f"dataset {self.name} ({why}): no preset of that name, generic BOP settings (masks {masks})"
+            )
+        if self.name_guessed and p.K is not None:
+            self._check_camera(self.root / (split or p.test_split))
+        return f"dataset {self.name} ({why}): its preset (test split {p.test_split!r}, masks {masks})"
+
+    def _check_camera(self, split_dir: Path) -> None:
+        scenes = sorted(d for d in split_dir.glob("*") if (d / "scene_camera.json").is_file())
+        if not scenes:
+            return  # no camera to tell (a missing split fails later, with its own message)
+        path = scenes[0] / "scene_camera.json"
+        cams = io.read_scene_camera(path, depth_scale=1.0)  # only K is looked at
+        if not cams:
+            return
+        K, (pfx, pfy) = next(iter(cams.values())).K, self.preset.K[:2]
+        fx, fy = float(K[0, 0]), float(K[1, 1])
+        if max(abs(fx / pfx - 1.0), abs(fy / pfy - 1.0)) > PRESET_FOCAL_TOL:
+            raise input_error(
+                path,
+                f"focal length fx={fx:.1f}, fy={fy:.1f} does not match the {self.name} preset's ({pfx:g}, "
+                f"{pfy:g}) that the folder name {self.root.name!r} chose: name the dataset with --dataset",
+            )
 
     # --- models -----------------------------------------------------------------------------
     def models_dir(self, eval: bool = False) -> Path:
@@ -150,10 +187,29 @@ class BopDataset:
         split = split or self.preset.test_split
         if path is None:
             p = self.root / "test_targets_bop19.json"
-            if split == self.preset.test_split and p.is_file():
-                return [t for t in io.read_targets(p) if (self.root / split / f"{t.scene_id:06d}").is_dir()]
+            if split == self.preset.test_split and p.is_file():  # scenes not downloaded are left out
+                listed = [t for t in io.read_targets(p) if (self.root / split / f"{t.scene_id:06d}").is_dir()]
+                return self._listed_images(split, listed, p)
             return self.all_targets(split)
-        return io.read_targets(path)
+        return self._listed_images(split, io.read_targets(path), Path(path))
+
+    def _listed_images(self, split: str, targets: list[Target], source: Path) -> list[Target]:
+        """``targets`` from the file ``source``, refused when one names an image the split does not have
+        (no scene folder, or no scene_camera.json entry): every command says so alike, before any work."""
+        images: dict[int, set[int]] = {}
+        for t in targets:
+            if t.scene_id not in images:
+                scene = self.scene_dir(split, t.scene_id)
+                if not scene.is_dir():
+                    raise input_error(source, f"scene {t.scene_id} image {t.im_id}: no scene folder {scene}")
+                images[t.scene_id] = set(self.scene_camera(split, t.scene_id))
+            if t.im_id not in images[t.scene_id]:
+                raise input_error(
+                    source,
+                    f"scene {t.scene_id} image {t.im_id}: no such image "
+                    f"({self.scene_dir(split, t.scene_id) / 'scene_camera.json'} does not list it)",
+                )
+        return targets
 
     def all_targets(self, split: str) -> list[Target]:
         """One target per (scene, image, object) over every GT instance of ``split``."""

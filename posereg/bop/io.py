@@ -352,6 +352,13 @@ def read_targets(path: str | Path) -> list[Target]:
         ]
     except (KeyError, TypeError, ValueError) as e:
         raise input_error(path, f"malformed target entry ({type(e).__name__}: {e})") from None
+    for k, t in enumerate(targets):  # a target of no instance asks for nothing: a typo, not a request
+        if t.inst_count < 1:
+            raise input_error(
+                path,
+                f"target {k} (scene {t.scene_id}, image {t.im_id}, obj {t.obj_id}): inst_count "
+                f"{t.inst_count}, must be ≥ 1",
+            )
     return merge_targets(targets)
 
 

@@ -153,6 +153,7 @@ def evaluate_cmd(
     for path in results:  # every input readable before the first is scored
         read_text(path)
     ds = BopDataset(root, dataset, models_info)
+    console.print(ds.preset_note(split), highlight=False, soft_wrap=True)
     all_scores: list[Scores] = []
     for path in results:
         with progress_bar(f"[bold]{path.name}[/]", console=err_console, transient=True) as bar:

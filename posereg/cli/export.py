@@ -122,6 +122,8 @@ def bop_export(
 
     diskcache.use(cache_dir)
 
+    if targets is not None and all_instances:
+        raise input_error("--targets", "does not apply with --all (every GT instance): give one of them")
     folder = out.endswith(("/", os.sep)) or Path(out).is_dir()
     reads = [("--root", root), ("--targets", targets), ("--detections", detections)]
     reads += mo.checkpoint_inputs(method, checkpoint)
@@ -138,14 +140,13 @@ def bop_export(
     ds = BopDataset(root, dataset)
     split = split or ds.preset.test_split
     ds.split_dir(split)  # fail early, with the path, on a wrong split
+    console.print(ds.preset_note(split), highlight=False, soft_wrap=True)
     if targets is not None:
         io.read_targets(targets)  # fail early on a bad targets file
     if detections is not None:
         from posereg.bop.detections import read_detections
 
         read_detections(detections)  # fail early on a bad detections file
-    elif min_score is not None:
-        raise input_error("--min-score", "applies to --detections")
     options = mo.MethodOptions(
         method,
         checkpoint,

@@ -121,6 +121,8 @@ def make_method(
         method = _learned(base, checkpoint, device, seed, opts)
     elif base in CLASSICAL:
         hypotheses = opts.pop("hypotheses", None) if base == "icp" else None  # ICP from every hypothesis
+        if device != "auto":  # a classical method runs on the CPU: another --device would be ignored
+            opts["device"] = device
         if opts:
             raise PoseregError(
                 f"option(s) {', '.join(sorted(opts))} apply only to learned methods (hypotheses: also to "
