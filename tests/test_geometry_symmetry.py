@@ -73,3 +73,20 @@ def test_cli_writes_a_new_models_info_the_metrics_can_read(tmp_path, capsys):
     )
     assert main(["symmetries", str(d), "--out", str(d / "models_info.json")]) == 2
     assert "would overwrite the original" in capsys.readouterr().err
+
+
+def test_cli_shows_each_model_as_it_goes(tmp_path, capsys):
+    """A bar over the models (a scanned mesh of millions of faces takes a while), told each model's faces."""
+    from posereg.geometry.symmetry import models_info_with_symmetries
+    from posereg.synth.writer import load_models
+
+    d = tmp_path / "models"
+    box, cyl = trimesh.creation.box(extents=(40, 60, 100)), trimesh.creation.cylinder(30, 100, sections=32)
+    for i, m in enumerate((box, cyl), 1):
+        io.write_model_ply(d / f"obj_{i:06d}.ply", np.asarray(m.vertices), np.asarray(m.faces))
+    started: list[tuple[int, int]] = []
+    models_info_with_symmetries(load_models(d), on_start=lambda o, f: started.append((o, f)))
+    assert started == [(1, len(box.faces)), (2, len(cyl.faces))]
+    assert main(["symmetries", str(d)]) == 0
+    bar = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("symmetries "))
+    assert "2/2" in bar

@@ -115,6 +115,20 @@ def test_diameter_of():
     assert tf.diameter_of(flat) == pytest.approx(5.0)
 
 
+@pytest.mark.parametrize("shape", ["sphere", "rod"])
+def test_diameter_of_many_hull_points_is_every_pair_s_largest(shape):
+    """Past max_points hull vertices only cells that can hold a longer pair are compared: the same value as
+    every pair (a sphere's points are all on its hull, a rod's ends few)."""
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(3000, 3))
+    p /= np.linalg.norm(p, axis=1, keepdims=True)
+    p *= [100.0, 100.0, 100.0] if shape == "sphere" else [200.0, 15.0, 10.0]
+    every_pair = max(
+        float(np.linalg.norm(p[i : i + 500, None] - p[None], axis=-1).max()) for i in range(0, 3000, 500)
+    )
+    assert tf.diameter_of(p, max_points=200) == every_pair
+
+
 def test_rotvec_to_matrix_is_rodrigues_batched():
     rng = np.random.default_rng(3)
     w = rng.normal(size=(4, 2, 3))  # (4, 2, 3) rotation vectors

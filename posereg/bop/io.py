@@ -145,7 +145,7 @@ def read_model(path: str | Path, obj_id: int, info: dict | None = None) -> Objec
     _check_faces(path, faces, len(vertices))
     from posereg.geometry.transforms import diameter_of
 
-    if not diameter_of(vertices) > 0:
+    if not np.ptp(vertices, axis=0).max() > 0:
         raise input_error(path, "mesh has zero size (all its vertices coincide)")
     if info is None:
         info = {"diameter": diameter_of(vertices), "symmetries_discrete": [], "symmetries_continuous": []}

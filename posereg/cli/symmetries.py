@@ -15,7 +15,7 @@ import typer
 from rich.table import Table
 
 from posereg import outputs
-from posereg.cli.app import app, console
+from posereg.cli.app import app, console, progress_bar
 from posereg.errors import PoseregError, input_error
 
 TOLERANCE = 0.02  # posereg.geometry.symmetry.TOLERANCE, without importing Open3D for --help
@@ -51,7 +51,8 @@ def symmetries(
     outputs.check([("MODELS_DIR", models_dir)], [outputs.file("--out", out)])
     if out.parent.exists() and not out.parent.is_dir():
         raise input_error(out, "its folder is a file")
-    models = load_models(models_dir)
+    with console.status(f"reading the models in {models_dir}"):
+        models = load_models(models_dir)
     table = Table(title=f"symmetries of {models_dir} (tolerance {tolerance:g} × diameter)")
     for col in ("obj_id", "continuous axes", "discrete", "ms"):
         table.add_column(col, justify="right")
@@ -61,7 +62,18 @@ def symmetries(
         axes = ", ".join("[" + " ".join(f"{v:+.2f}" for v in c["axis"]) + "]" for c in found.continuous)
         table.add_row(str(obj_id), axes or "–", str(len(found.discrete)), f"{1000 * found.seconds:.0f}")
 
-    info = models_info_with_symmetries(models, tolerance, samples, on_model=row)
+    with progress_bar("[bold]symmetries", info=True, transient=False) as bar:
+        task = bar.add_task("models", total=len(models), info="")
+
+        def start(obj_id: int, n_faces: int) -> None:  # a scanned mesh of millions of faces takes a while
+            bar.update(task, info=f"obj {obj_id} ({n_faces:,} faces)")
+
+        def done(obj_id: int, found: Symmetries) -> None:
+            row(obj_id, found)
+            bar.advance(task)
+
+        info = models_info_with_symmetries(models, tolerance, samples, on_model=done, on_start=start)
+        bar.update(task, info="")
     write_json(out, info)
     console.print(table)
     console.print(f"wrote {out} ({len(models)} models, {time.perf_counter() - t0:.1f} s)", highlight=False)

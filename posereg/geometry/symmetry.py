@@ -173,14 +173,17 @@ def models_info_with_symmetries(
     tolerance: float = TOLERANCE,
     n_samples: int = 3000,
     on_model: Callable[[int, Symmetries], None] | None = None,
+    on_start: Callable[[int, int], None] | None = None,
 ) -> dict[str, dict]:
     """A models_info.json (obj_id → entry) whose symmetry fields are what :func:`find_symmetries` finds.
 
     models: objects with ``obj_id``, ``vertices`` (V, 3) mm, ``faces`` and ``info`` (their models_info entry,
     kept but for its symmetries), e.g. :func:`posereg.synth.writer.load_models`'s. ``on_model(obj_id, found)``
-    is called after each model (progress, a table)."""
+    is called after each model (progress, a table), ``on_start(obj_id, n_faces)`` before it."""
     info: dict[str, dict] = {}
     for m in models:
+        if on_start is not None:
+            on_start(m.obj_id, len(m.faces))
         found = find_symmetries(m.vertices, m.faces, tolerance, n_samples)
         entry = {k: v for k, v in m.info.items() if not k.startswith("symmetries_")}
         info[str(m.obj_id)] = {**entry, **found.models_info()}

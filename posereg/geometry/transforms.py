@@ -110,7 +110,10 @@ def cube_group() -> np.ndarray:
 
 
 def diameter_of(points: np.ndarray, max_points: int = 4000) -> float:
-    """Largest distance between two points (exact on the convex hull when available)."""
+    """Largest distance between two points (exact on the convex hull when available).
+
+    A scanned mesh's hull can hold ~10⁵ vertices (all pairs: minutes, GBs): past ``max_points`` they are
+    binned in a grid and only cells whose boxes can be farther apart than a subset's diameter are compared."""
     p = np.asarray(points, dtype=np.float64)
     try:
         from posereg._open3d import o3d
@@ -121,8 +124,38 @@ def diameter_of(points: np.ndarray, max_points: int = 4000) -> float:
     except Exception:  # degenerate (flat) point sets have no 3D hull
         if len(p) > max_points:
             p = p[np.random.default_rng(0).choice(len(p), max_points, replace=False)]
+    if len(p) <= max_points:
+        return _farthest(p, p)
+    lower = _farthest(*[p[np.random.default_rng(0).choice(len(p), max_points, replace=False)]] * 2)
+    return max(lower, _binned_farthest(p, lower))
+
+
+def _farthest(a: np.ndarray, b: np.ndarray) -> float:
+    """The largest distance between a point of a (N, 3) and one of b (M, 3), in (512, M) blocks."""
     best = 0.0
-    for i in range(0, len(p), 512):
-        d = np.linalg.norm(p[i : i + 512, None, :] - p[None, :, :], axis=-1)
-        best = max(best, float(d.max()))
+    for i in range(0, len(a), 512):
+        best = max(best, float(np.linalg.norm(a[i : i + 512, None, :] - b[None, :, :], axis=-1).max()))
+    return best
+
+
+def _binned_farthest(p: np.ndarray, lower: float, n: int = 16) -> float:
+    """The largest distance among p (N, 3) if it exceeds ``lower``: p binned in n³ cells, the points of
+    two cells compared only when their boxes' farthest corners are at least ``lower`` apart."""
+    lo = p.min(0)
+    cell = np.maximum((p.max(0) - lo) / n, 1e-12)  # (3,)
+    ijk = np.minimum(((p - lo) / cell).astype(np.int64), n - 1)  # (N, 3)
+    key = (ijk[:, 0] * n + ijk[:, 1]) * n + ijk[:, 2]
+    order = np.argsort(key, kind="stable")
+    p, key = p[order], key[order]
+    _, start = np.unique(key, return_index=True)
+    stop = np.append(start[1:], len(p))
+    bmin, bmax = np.minimum.reduceat(p, start, axis=0), np.maximum.reduceat(p, start, axis=0)  # (C, 3)
+    best = 0.0
+    for i in range(len(start)):
+        gap = np.maximum(np.abs(bmax[i] - bmin), np.abs(bmax - bmin[i]))  # (C, 3) farthest corners
+        far = np.flatnonzero(np.linalg.norm(gap, axis=1) >= lower)
+        far = far[far >= i]  # each pair once
+        if len(far):
+            other = np.concatenate([p[start[j] : stop[j]] for j in far])
+            best = max(best, _farthest(p[start[i] : stop[i]], other))
     return best
