@@ -379,6 +379,16 @@ CASES: list[tuple[str, Callable[[dict, Path], list], str]] = [
     ),
     ("prepare-seed-too-large", lambda c, t: ["prepare", "synth", "--seed", str(2**32)], "--seed must be"),
     # symmetries
+    (
+        "symmetries-samples-huge",
+        lambda c, t: [
+            "symmetries",
+            t / "models",
+            "--samples",
+            "10000000",
+        ],  # refused before the folder is read
+        "in 100..100000",
+    ),
     ("symmetries-zero-size-mesh", lambda c, t: ["symmetries", c["zero_size"]], "mesh has zero size"),
     (
         "symmetries-face-index-out-of-range",

@@ -19,6 +19,9 @@ from posereg.cli.app import app, console, progress_bar
 from posereg.errors import PoseregError, input_error
 
 TOLERANCE = 0.02  # posereg.geometry.symmetry.TOLERANCE, without importing Open3D for --help
+# --samples: fewer miss thin features; each sample is a closest-point query per candidate symmetry (~10³),
+# so 10⁵ already takes minutes a model
+SAMPLES = (100, 100_000)
 
 
 @app.command()
@@ -43,8 +46,8 @@ def symmetries(
 
     if not 0.0 < tolerance < 0.5:
         raise PoseregError(f"--tolerance must lie in (0, 0.5), got {tolerance}")
-    if samples < 100:
-        raise PoseregError(f"--samples must be >= 100, got {samples}")
+    if not SAMPLES[0] <= samples <= SAMPLES[1]:
+        raise PoseregError(f"--samples must lie in {SAMPLES[0]}..{SAMPLES[1]}, got {samples}")
     out = out or models_dir / "models_info_symmetries.json"
     if out.resolve() == (models_dir / "models_info.json").resolve():
         raise input_error(out, "would overwrite the original models_info.json; choose another --out")
