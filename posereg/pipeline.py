@@ -471,6 +471,7 @@ def export_dataset(
     targets are done: ``resume`` skips those and refuses another run's CSV; a lock fails a second writer at
     once. ``detections``: a BOP detections JSON whose masks stand for the GT masks (each detection of the
     object at or above ``min_score``, scored by :func:`combined_score`); a target with none is a failure.
+    ``min_score`` also drops every estimate whose final score falls below it (a failure that says so).
     ``colour``: hand each image's rgb/ (or gray/) file to the method, when the split has one (recorded).
     """
     out_csv = Path(out_csv)
@@ -480,12 +481,14 @@ def export_dataset(
     targets = dataset.all_targets(split) if all_instances else dataset.targets(split, targets_path)
     params = params or CloudParams(erode_mask=dataset.preset.erode_mask)
     index = DetectionIndex(detections, min_score) if detections is not None else None
-    if index is None and min_score is not None:
-        raise PoseregError("--min-score applies to --detections")
+    if min_score is not None and not 0.0 <= min_score <= 1.0:
+        raise PoseregError(f"the minimum score must lie in [0, 1] (scores do), got {min_score}")
     if index is not None:
         check_detections(index, dataset, split)
     if index is not None:
-        provenance = {**(provenance or {}), "detections": index.digest, "min_score": min_score}
+        provenance = {**(provenance or {}), "detections": index.digest}
+    if index is not None or min_score is not None:
+        provenance = {**(provenance or {}), "min_score": min_score}
     colour = colour and uses_colour(method) and _has_colour(dataset, split)
     if colour:
         _check_colour(dataset, split, targets)
@@ -512,6 +515,7 @@ def export_dataset(
             on_result,
             index,
             colour,
+            min_score,
         )
         report.n_redone = redone
         return report
@@ -599,6 +603,7 @@ def _export_locked(
     on_result: Callable[[Instance, RegistrationResult], None] | None,
     detections: DetectionIndex | None = None,
     colour: bool = False,
+    min_score: float | None = None,
 ) -> ExportReport:
     """:func:`export_dataset` once the lock is held and the earlier run's rows are known."""
     by_image = {
@@ -662,6 +667,11 @@ def _export_locked(
                     score = float(r.score)
                     if detections is not None:
                         score = combined_score(detections.score(inst.detection), score)
+                    if min_score is not None and score < min_score:  # dropped, and said so
+                        why = f"{inst}: score {score:.4f} is below the minimum score {min_score:g}"
+                        ids = (inst.scene_id, inst.im_id, inst.obj_id, inst.gt_index)
+                        report.failures.append(Failure(*ids, why, inst.detection))
+                        continue
                     rows.append(Estimate(p.scene_id, p.im_id, inst.obj_id, score, r.R, r.t))
                     if on_result:
                         on_result(inst, r)

@@ -53,9 +53,13 @@ def _export(root, out, *extra) -> int:
 
 
 def _rows(path) -> list[tuple]:
+    return _rows_of(read_results(path))
+
+
+def _rows_of(estimates) -> list[tuple]:
     return sorted(
         (e.scene_id, e.im_id, e.obj_id, round(e.score, 6), *np.round(e.R.ravel(), 6), *np.round(e.t, 4))
-        for e in read_results(path)
+        for e in estimates
     )
 
 
@@ -150,3 +154,21 @@ def test_bad_detections_are_one_line_and_exit_2(root, tmp_path, capsys, edit, pr
     err = capsys.readouterr().err
     assert problem in err and str(tmp_path / "dets.json") in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "det.csv").exists()
+
+
+def test_min_score_drops_the_estimates_below_it_and_says_so(root, tmp_path, capsys):
+    """Without detections too: an estimate scored below --min-score is no row but a failure naming its
+    score; the rows kept are the unfiltered run's at or above it, and a resumed run redoes nothing."""
+    common = ["--icp", "--no-resume"]
+    assert _export(root, tmp_path / "all.csv", *common) == 0
+    every = read_results(tmp_path / "all.csv")
+    cut = float(np.median([e.score for e in every]))
+    capsys.readouterr()
+    assert _export(root, tmp_path / "cut.csv", *common, "--min-score", f"{cut:.6f}") == 0
+    out = capsys.readouterr().out
+    kept = read_results(tmp_path / "cut.csv")
+    want = sorted((e.scene_id, e.im_id, e.obj_id, e.score) for e in every if e.score >= float(f"{cut:.6f}"))
+    assert sorted((e.scene_id, e.im_id, e.obj_id, e.score) for e in kept) == want
+    assert 0 < len(kept) < len(every) and "is below the minimum score" in out
+    assert _export(root, tmp_path / "cut.csv", "--icp", "--min-score", f"{cut:.6f}") == 0
+    assert _rows(tmp_path / "cut.csv") == _rows_of(kept) and "0 rows written" in capsys.readouterr().out

@@ -108,7 +108,10 @@ def bop_export(
         "target's object is estimated, scored by detection × fit.",
     ),
     min_score: float = typer.Option(
-        None, "--min-score", help="With --detections: skip detections scored below this (default: all)."
+        None,
+        "--min-score",
+        help="Drop estimates scored below this (each a failure that says so); with --detections also skip "
+        "detections below it before registering (default: keep all).",
     ),
     json_out: Path = typer.Option(
         None, "--json", help="Also write the run's summary (counts, median ms per instance) as JSON here."
