@@ -27,6 +27,7 @@ def test_export_writes_a_valid_csv_reports_failures_and_resumes(tiny_root, tmp_p
         "tiny",
         "--method",
         "icp",
+        "--no-icp",
         "--out",
         f"{out_dir}/",
     ]
@@ -74,7 +75,10 @@ def test_export_writes_its_summary_as_json(tiny_root, tmp_path):
         (["--split", "val"], "split 'val' not found"),
         (["--method", "sift"], "unknown method 'sift'"),
         (["--method", "idam-mn"], "needs a trained checkpoint (none ships for it)"),
-        (["--method", "icp", "--icp-keep", "4"], "--icp-keep applies to ICP refinement: add --icp"),
+        (
+            ["--method", "icp", "--no-icp", "--icp-keep", "4"],
+            "--icp-keep applies to ICP refinement: add --icp",
+        ),
         (["--method", "icp+icp", "--icp-keep", "0"], "--icp-keep must be >= 1, got 0"),
     ],
 )
@@ -98,9 +102,9 @@ def test_export_of_dcp_mn_without_a_checkpoint_runs_the_shipped_weights(tiny_roo
 
     if shipped_checkpoint("dcp-mn") is None:
         pytest.skip("no weights ship in this checkout")
-    out = tmp_path / "x.csv"
-    assert main(["bop-export", "--root", str(tiny_root), "--method", "dcp-mn", "--out", str(out)]) == 0
+    out = tmp_path / "x.csv"  # no --method, no --icp: what register runs by default (issue 35)
+    assert main(["bop-export", "--root", str(tiny_root), "--out", str(out)]) == 0
     assert len(read_results(out)) == N_ROWS
     run = json.loads(sidecar_path(out).read_text())["run"]
-    assert run["method"] == "dcp-mn" and run["checkpoint_sha256"] == shipped_info("dcp-mn")["sha256"]
+    assert run["method"] == "dcp-mn+icp" and run["checkpoint_sha256"] == shipped_info("dcp-mn")["sha256"]
     assert run["options"]["hypotheses"] in (None, 24)

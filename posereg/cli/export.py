@@ -91,7 +91,7 @@ def bop_export(
     ),
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
-    icp: mo.UseICP = False,
+    icp: mo.UseICP = True,
     icp_candidates: mo.ICPCandidates = None,
     icp_keep: mo.ICPKeep = None,
     hypotheses: mo.Hypotheses = None,

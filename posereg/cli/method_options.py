@@ -34,8 +34,7 @@ _ICP_HELP = (
     f"{'→'.join(f'{d:g}' for d in VERIFY.coarse_distances_mm)} mm, ranked by their fit to the depth and the "
     f"mask, the best {VERIFY.keep} aligned to both at {VERIFY.fine_distance_mm:g} mm"
 )
-UseICP = Annotated[bool, typer.Option("--icp", help=f"{_ICP_HELP}.")]
-UseICPByDefault = Annotated[
+UseICP = Annotated[
     bool, typer.Option("--icp/--no-icp", help=f"{_ICP_HELP}; --no-icp: the method's own pose.")
 ]
 ICPCandidates = Annotated[

@@ -160,7 +160,7 @@ def register(
     ),
     method: mo.Method = "dcp-mn",
     checkpoint: mo.Checkpoint = None,
-    icp: mo.UseICPByDefault = True,
+    icp: mo.UseICP = True,
     icp_candidates: mo.ICPCandidates = None,
     icp_keep: mo.ICPKeep = None,
     hypotheses: mo.Hypotheses = None,
