@@ -31,6 +31,7 @@ from posereg.bop.types import Estimate, ObjectModel, Target
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, clean_stale_temps, file_lock, write_json
 from posereg.geometry.clouds import CloudParams, target_cloud
+from posereg.geometry.plausibility import implausible
 from posereg.methods.base import RegistrationMethod, RegistrationResult, View
 
 
@@ -69,16 +70,22 @@ def estimate_pose(
 # Fewer valid depth pixels than this under the mask and a fit proves little: 16 pixels of table fit any
 # pose's surface. Correct GT masks have ≥ 980 (YCB-V) / 203 (LM-O); 1 % of the generated ones have fewer.
 MIN_SUPPORT_PX = 100
+MIN_MATCHES = 3  # a rigid fit from fewer point matches is not determined
 
 
 def flag_support(res: RegistrationResult, view: View) -> RegistrationResult:
-    """Mark ``res`` unreliable when its view's mask holds fewer than MIN_SUPPORT_PX valid depth pixels, and
-    scale its score by the shortfall (n / MIN_SUPPORT_PX), so that it never reads as a confident pose."""
+    """Mark ``res`` unreliable when its view's mask holds fewer than MIN_SUPPORT_PX valid depth pixels (its
+    score scaled by the shortfall, n / MIN_SUPPORT_PX, so that it never reads as a confident pose), or when
+    an unverified pose (no ``evidence``: not ``+icp``) rests on fewer than MIN_MATCHES matches (score 0)."""
     n = int(np.count_nonzero(view.mask & (view.depth_mm > 0)))
     if n < MIN_SUPPORT_PX:
         res.reliable = False
         res.reason = f"the fit rests on {n} depth pixels (fewer than {MIN_SUPPORT_PX})"
         res.score = float(res.score) * n / MIN_SUPPORT_PX
+    elif not res.evidence and res.matches is not None and len(res.matches) < MIN_MATCHES:
+        res.reliable = False
+        res.reason = f"the pose rests on {len(res.matches)} point matches (fewer than {MIN_MATCHES})"
+        res.score = 0.0
     return res
 
 
@@ -250,6 +257,7 @@ def _prepare_image(
     seed: int,
     detections: DetectionIndex | None = None,
     colour: bool = False,
+    force: bool = False,
 ) -> _Prepared:
     """Load depth, masks and models of one image and build every instance's target cloud; with ``colour``
     also the image's rgb/ (or gray/) file, when it has one."""
@@ -280,6 +288,8 @@ def _prepare_image(
             try:
                 model = models(t.obj_id)
                 mask = load_mask()  # (H, W) bool
+                if not force and (bad := implausible(depth, mask, cam.K, model.diameter)) is not None:
+                    raise PoseregError(f"{inst}: {bad[1]}")
                 t0 = time.perf_counter()
                 y = target_cloud(
                     depth, mask, cam.K, model.size, instance_seed(seed, inst), params, where=str(inst)
@@ -460,6 +470,7 @@ def export_dataset(
     detections: str | Path | None = None,
     min_score: float | None = None,
     colour: bool = True,
+    force: bool = False,
 ) -> ExportReport:
     """Register every target of ``split`` and write a BOP results CSV; see the module docstring.
 
@@ -473,6 +484,8 @@ def export_dataset(
     object at or above ``min_score``, scored by :func:`combined_score`); a target with none is a failure.
     ``min_score`` also drops every estimate whose final score falls below it (a failure that says so).
     ``colour``: hand each image's rgb/ (or gray/) file to the method, when the split has one (recorded).
+    An instance whose masked depth cannot show its model (:func:`~posereg.geometry.plausibility.implausible`)
+    is a failure that says why, unless ``force`` (recorded).
     """
     out_csv = Path(out_csv)
     if workers < 1 or batch_size < 1:
@@ -492,7 +505,7 @@ def export_dataset(
     colour = colour and uses_colour(method) and _has_colour(dataset, split)
     if colour:
         _check_colour(dataset, split, targets)
-    provenance = {**(provenance or {}), "colour": colour}
+    provenance = {**(provenance or {}), "colour": colour, **({"force": True} if force else {})}
     run = _run_identity(dataset, split, method, params, seed, provenance)
     with file_lock(lock_path(out_csv), out_csv):
         for p in (out_csv, sidecar_path(out_csv)):
@@ -516,6 +529,7 @@ def export_dataset(
             index,
             colour,
             min_score,
+            force,
         )
         report.n_redone = redone
         return report
@@ -604,6 +618,7 @@ def _export_locked(
     detections: DetectionIndex | None = None,
     colour: bool = False,
     min_score: float | None = None,
+    force: bool = False,
 ) -> ExportReport:
     """:func:`export_dataset` once the lock is held and the earlier run's rows are known."""
     by_image = {
@@ -628,7 +643,8 @@ def _export_locked(
         model(obj_id)
 
     def prepare(key: tuple[int, int]) -> _Prepared:
-        return _prepare_image(dataset, split, files, by_image[key], model, params, seed, detections, colour)
+        ts = by_image[key]
+        return _prepare_image(dataset, split, files, ts, model, params, seed, detections, colour, force)
 
     pool = ThreadPoolExecutor(workers) if workers > 1 else None
     prepared = pool.map(prepare, todo) if pool else map(prepare, todo)

@@ -16,7 +16,7 @@ from posereg.bop.dataset import BopDataset
 from posereg.cli import main
 from posereg.geometry.plausibility import implausible
 from posereg.methods.base import RegistrationResult, View
-from posereg.pipeline import MIN_SUPPORT_PX, flag_support
+from posereg.pipeline import MIN_MATCHES, MIN_SUPPORT_PX, flag_support
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 REAL = [(SHARED / "ycbv-real" / "ycbv", "train_real"), (SHARED / "lmo-real" / "lmo", "test")]
@@ -169,3 +169,51 @@ def test_min_score_flags_a_pose_below_it_and_exits_3(frame, tmp_path, capsys):
         assert reliable or f"below --min-score {float(f'{min_score:.4f}'):g}" in record["reason"]
     capsys.readouterr()
     assert main([*base, "--min-score", "1.5"]) == 2 and "--min-score" in capsys.readouterr().err
+
+
+def test_bop_export_fails_the_instances_that_lie_and_refuses_a_split_that_does(tmp_path, capsys):
+    """A scene_camera.json whose depth_scale is 100× too small: every instance's masked depth is a few mm
+    from the lens, so each is a failure saying why, and a run with no row left is one line and exit 2;
+    --force registers them anyway. The tiny root as written is never refused (tests/test_cli_export.py)."""
+
+    from test_pipeline import write_tiny_bop
+
+    root = write_tiny_bop(tmp_path / "tiny")
+    for cam_file in root.glob("test/*/scene_camera.json"):
+        cams = json.loads(cam_file.read_text())
+        for c in cams.values():
+            c["depth_scale"] *= 0.01
+        cam_file.write_text(json.dumps(cams))
+    before = _digest([p for p in root.rglob("*") if p.is_file()])
+    args = [
+        "bop-export",
+        "--root",
+        str(root),
+        "--method",
+        "icp",
+        "--no-icp",
+        "--out",
+        str(tmp_path / "r.csv"),
+    ]
+    assert main(args) == 2
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and "4 instances fail the plausibility check and none passed" in lines[0]
+    assert "--force" in lines[0]
+    assert "mm away" in lines[0]
+    forced = ["bop-export", "--root", str(root), "--method", "icp", "--no-icp", "--force", "--no-resume"]
+    assert main([*forced, "--out", str(tmp_path / "f.csv")]) == 0
+    assert "plausibility" not in capsys.readouterr().out
+    assert _digest([p for p in root.rglob("*") if p.is_file()]) == before
+
+
+@pytest.mark.parametrize("n_matches, evidence", [(2, {}), (3, {}), (2, {"fitness": 1.0})])
+def test_an_unverified_pose_on_too_few_matches_is_flagged(n_matches, evidence):
+    depth, mask = np.full((60, 100), 800.0), np.ones((60, 100), bool)
+    res = RegistrationResult(
+        np.eye(3), np.zeros(3), 0.9, matches=np.zeros((n_matches, 2), int), evidence=evidence
+    )
+    res = flag_support(res, View(depth, mask, K))
+    few = n_matches < MIN_MATCHES and not evidence  # a verified (+icp) pose stands on its own fit
+    assert res.reliable is not few and res.score == (0.0 if few else 0.9)
+    assert few == (res.reason is not None and "2 point matches" in res.reason)

@@ -24,7 +24,7 @@ from posereg import outputs
 from posereg.bop import io
 from posereg.cli import method_options as mo
 from posereg.cli.app import app, console, progress_bar
-from posereg.errors import input_error
+from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, check_output_dir, write_json
 from posereg.methods.base import RegistrationMethod
 
@@ -116,11 +116,18 @@ def bop_export(
     json_out: Path = typer.Option(
         None, "--json", help="Also write the run's summary (counts, median ms per instance) as JSON here."
     ),
+    force: bool = typer.Option(
+        False,
+        "--force",
+        help="Register instances whose masked depth cannot show their model (a wrong depth scale, "
+        "intrinsics, mesh units or mask), which are otherwise failures that say why.",
+    ),
 ) -> None:
     """Estimate every target of a BOP split and write a BOP19 results CSV (with per-image time)."""
     from posereg import diskcache
     from posereg.bop.dataset import BopDataset
     from posereg.bop.results import method_file_name
+    from posereg.geometry.plausibility import UNITS
     from posereg.pipeline import export_dataset, lock_path, sidecar_path
 
     diskcache.use(cache_dir)
@@ -191,6 +198,7 @@ def bop_export(
             detections=detections,
             min_score=min_score,
             colour=colour,
+            force=force,
         )
 
     summary = Table(title=f"{meth.name} → {out_csv}", show_header=False)
@@ -214,6 +222,12 @@ def bop_export(
             stages.add_column(k, justify="right")
         stages.add_row(*(f"{v:.1f}" for v in ms.values()))
         console.print(stages)
+    lies = [f for f in report.failures if f.reason.endswith(UNITS)]
+    if lies and report.n_rows == 0:  # not one instance that could be registered was plausible
+        raise PoseregError(
+            f"{root}: {len(lies)} instances fail the plausibility check and none passed, e.g. "
+            f"{lies[0].reason} (--force registers them)"
+        )
     if json_out is not None:
         write_json(
             json_out,

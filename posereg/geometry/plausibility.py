@@ -14,6 +14,8 @@ import numpy as np
 
 from posereg.geometry.clouds import backproject
 
+UNITS = "check the depth scale, the intrinsics and the model's units (mm)"  # ends every reason
+
 
 @dataclass(frozen=True)
 class PlausibilityConfig:
@@ -46,7 +48,7 @@ def implausible(
         return None
     d = float(diameter)
     z = float(np.median(pts[:, 2]))
-    units = "check the depth scale (--depth-scale), the intrinsics and the model's units (mm)"
+    units = UNITS
     if z < cfg.min_distance * d:
         near = f"nearer than {cfg.min_distance:g}× the model's diameter ({d:.0f} mm)"
         return "depth", f"the masked depth is {z:.3g} mm away, {near}: {units}"
