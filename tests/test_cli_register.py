@@ -328,3 +328,27 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
         assert run(["register", frame["depth"], other, frame["model"], *cam, "--detection-index", index]) == 2
         err = capsys.readouterr().err
         assert problem in err and str(other) in err and len(err.strip().splitlines()) == 1
+
+
+def test_save_ply_writes_the_masked_cloud_and_the_posed_model_and_the_json_has_a_quaternion(frame, tmp_path):
+    import trimesh
+
+    from posereg.geometry.clouds import backproject
+    from posereg.geometry.transforms import axis_angle
+
+    out, plys = tmp_path / "pose.json", tmp_path / "plys"
+    args = [*base_args(frame), "--K", KARG, "--depth-scale", 0.1, "--method", "icp", "--out", out]
+    assert run([*args, "--save-ply", plys]) == 0
+    pose = json.loads(out.read_text())
+    R, t = np.array(pose["R"]), np.array(pose["t"])
+    depth = io.read_depth(frame["depth"], 0.1)
+    target = trimesh.load(plys / "target.ply")
+    np.testing.assert_allclose(target.vertices, backproject(depth, io.read_mask(frame["mask"]), K), atol=1e-4)
+    model = io.read_model(frame["model"], 1)
+    posed = trimesh.load(plys / "model.ply", process=False)
+    np.testing.assert_allclose(posed.vertices, model.vertices @ R.T + t, atol=1e-3)  # float32 PLY
+    w, x, y, z = pose["q_wxyz"]
+    angle, axis = 2 * np.arccos(np.clip(w, -1, 1)), np.array([x, y, z])
+    rebuilt = axis_angle(axis / max(np.linalg.norm(axis), 1e-12), angle)
+    np.testing.assert_allclose(rebuilt, R, atol=1e-6)
+    assert w >= 0 and np.linalg.norm(pose["q_wxyz"]) == pytest.approx(1.0)

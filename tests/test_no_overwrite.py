@@ -44,6 +44,7 @@ PATHS: dict[str, dict[str, str]] = {
         "--method": IN_FILE,  # a checkpoint file may stand for the method
         "--out": OUT_FILE,
         "--overlay": OUT_FILE,
+        "--save-ply": OUT_DIR,
         "--cache-dir": CACHE,
     },
     "bop-export": {
@@ -128,7 +129,11 @@ SOURCES = {
 WRITTEN = {
     "evaluate": {".csv": "errors.csv", ".json": "scores.json"},
     "train": {".pt": "best.pt", ".json": "config.json"},
+    "register": {".ply": "model.ply"},
 }
+# a folder output whose file names only some inputs can have: the others cannot land on it (a PNG is never
+# target.ply or model.ply)
+FOLDER_INPUTS = {("register", "--save-ply"): ("model",)}
 
 
 def _source(data: dict, key: str) -> Path:
@@ -209,7 +214,10 @@ class Cell:
             argv[-1] = "dcp-mn"
         argv += [] if "--checkpoint" in a or "--method" in a else ["--no-icp"]
         return argv + [
-            x for k in ("--init", "--rgb", "--checkpoint", "--out", "--overlay") if k in a for x in (k, a[k])
+            x
+            for k in ("--init", "--rgb", "--checkpoint", "--out", "--overlay", "--save-ply")
+            if k in a
+            for x in (k, a[k])
         ]
 
     def _bop_export(self, a: dict) -> list:
@@ -248,7 +256,7 @@ def _matrix() -> list[tuple[str, str, str]]:
     for command, kinds in PATHS.items():
         outs = [k for k, v in kinds.items() if v in (OUT_FILE, OUT_DIR)]
         ins = [k for k, v in kinds.items() if v in (IN_FILE, IN_DIR)]
-        cells += [(command, o, i) for o in outs for i in ins]
+        cells += [(command, o, i) for o in outs for i in FOLDER_INPUTS.get((command, o), ins)]
     return cells
 
 

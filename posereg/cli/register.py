@@ -113,6 +113,17 @@ def read_init(path: Path) -> np.ndarray:
     return T
 
 
+def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
+    """The unit quaternion (4,) [w, x, y, z] of rotation R (3, 3), w ≥ 0 (what ROS and most robot stacks take
+    beside t)."""
+    from trimesh.transformations import quaternion_from_matrix
+
+    T = np.eye(4)
+    T[:3, :3] = R
+    q = np.asarray(quaternion_from_matrix(T), np.float64)
+    return q if q[0] >= 0 else -q
+
+
 def pose_record(res, method: str, files: dict[str, str]) -> dict:
     """The JSON written by --out: pose (model→camera, mm), BOP-style fields, score, matches, timings."""
     return {
@@ -121,6 +132,7 @@ def pose_record(res, method: str, files: dict[str, str]) -> dict:
         "t": np.asarray(res.t).tolist(),
         "cam_R_m2c": np.asarray(res.R).ravel().tolist(),
         "cam_t_m2c": np.asarray(res.t).ravel().tolist(),
+        "q_wxyz": quaternion_wxyz(np.asarray(res.R)).tolist(),
         "score": float(res.score),
         "reliable": bool(res.reliable),
         "reason": res.reason,
@@ -170,6 +182,12 @@ def register(
     seed: mo.Seed = 0,
     colour: mo.UseColour = True,
     cache_dir: mo.CacheDir = None,
+    save_ply: Path = typer.Option(
+        None,
+        "--save-ply",
+        help="Write the masked depth as a point cloud (target.ply) and the model at the pose (model.ply), "
+        "both in the camera frame in mm, into this folder, for a 3D viewer.",
+    ),
     min_score: float = typer.Option(
         None,
         "--min-score",
@@ -199,7 +217,11 @@ def register(
     reads += [("--camera", None if camera is None else Path(split_camera(camera)[0]))]
     outputs.check(
         reads + mo.checkpoint_inputs(method, checkpoint),
-        [outputs.file("--out", out), outputs.file("--overlay", overlay)],
+        [
+            outputs.file("--out", out),
+            outputs.file("--overlay", overlay),
+            outputs.folder("--save-ply", save_ply, ("target.ply", "model.ply")),
+        ],
     )
     for path, what in ((out, "--out"), (overlay, "--overlay")):
         if path is not None:
@@ -294,4 +316,24 @@ def register(
             image = (image * 255).astype(np.uint8)
         write_overlay(overlay, obj, cam.K, (res.R, res.t), rgb=image, depth_mm=depth_mm, mask=mask_b)
         console.print(f"overlay written to {overlay}")
+    if save_ply is not None:
+        write_debug_clouds(save_ply, depth_mm, mask_b, cam.K, obj, res.transformation)
+        console.print(f"target.ply and model.ply written to {save_ply}")
     return 3 if below else 0
+
+
+def write_debug_clouds(
+    folder: Path, depth_mm: np.ndarray, mask: np.ndarray, K: np.ndarray, obj, T: np.ndarray
+) -> None:
+    """FOLDER/target.ply: every valid masked depth pixel back-projected (camera frame, mm); FOLDER/model.ply:
+    the model's mesh moved by the pose T (4, 4), with its colours when it has vertex colours."""
+    import trimesh
+
+    from posereg.fsutil import atomic_write
+    from posereg.geometry.clouds import backproject
+
+    folder.mkdir(parents=True, exist_ok=True)
+    with atomic_write(folder / "target.ply", "wb") as f:
+        f.write(trimesh.PointCloud(backproject(depth_mm, mask, K)).export(file_type="ply"))
+    V = obj.vertices @ T[:3, :3].T + T[:3, 3]  # (V, 3) camera frame, mm
+    io.write_model_ply(folder / "model.ply", V, obj.faces)
