@@ -279,3 +279,16 @@ def _write_textured_box(path: Path) -> None:
     path.write_bytes(
         data.replace(b"comment https://github.com/mikedh/trimesh", b"comment TextureFile texture.png", 1)
     )
+
+
+def test_refine_to_budget_is_kept_by_content_and_hands_out_copies():
+    from posereg.synth.paint import refine_to_budget
+
+    mesh = make_object("box", 120.0, np.random.default_rng(3))
+    V1, F1 = refine_to_budget(mesh.vertices, mesh.faces, max_vertices=3000)
+    V1 += 1.0  # a caller's edit must not reach the kept copy
+    V2, F2 = refine_to_budget(mesh.vertices, mesh.faces, max_vertices=3000)
+    np.testing.assert_array_equal(V2 + 1.0, V1)
+    np.testing.assert_array_equal(F1, F2)
+    V3, _ = refine_to_budget(mesh.vertices, mesh.faces, max_vertices=1000)  # another budget: its own entry
+    assert len(V3) < len(V2)

@@ -98,11 +98,32 @@ def refine(vertices: np.ndarray, faces: np.ndarray, max_edge: float, max_iter: i
     return V, F
 
 
+_REFINED: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # by mesh content and budget: a seed's objects recur
+
+
 def refine_to_budget(
     vertices: np.ndarray, faces: np.ndarray, max_vertices: int = MAX_VERTICES, edge_rel: float = EDGE_REL
 ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`refine` coarse to fine (edges ÷1.4 a step, from 1/16 of the size) down to ``edge_rel`` × the
-    size (bbox diagonal), stopping at the last step within ``max_vertices`` (thin parts cost more)."""
+    size (bbox diagonal), stopping at the last step within ``max_vertices`` (thin parts cost more). The
+    result is kept per process by content, so a dataset generated again from the same objects refines once."""
+    import hashlib
+
+    v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
+    key = hashlib.sha1(
+        v.tobytes() + f.tobytes() + repr((v.shape, max_vertices, edge_rel)).encode()
+    ).hexdigest()
+    if key not in _REFINED:
+        if len(_REFINED) >= 64:
+            _REFINED.pop(next(iter(_REFINED)))
+        _REFINED[key] = _refine_to_budget(v, f, max_vertices, edge_rel)
+    V, F = _REFINED[key]
+    return V.copy(), F.copy()
+
+
+def _refine_to_budget(
+    vertices: np.ndarray, faces: np.ndarray, max_vertices: int, edge_rel: float
+) -> tuple[np.ndarray, np.ndarray]:
     D = _size(np.asarray(vertices, np.float64))
     edge, target = max(D / 16.0, edge_rel * D), edge_rel * D
     V, F = refine(vertices, faces, edge)
