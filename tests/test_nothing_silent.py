@@ -149,7 +149,7 @@ def test_model_units_against_models_info_and_the_metres_warning(tmp_path):
     assert io.model_units_warning(io.read_model(tmp_path / "mm.ply", 1)) is None
 
 
-def test_register_warns_about_a_model_in_metres(tmp_path, capsys):
+def test_register_warns_about_a_model_in_metres_told_mm_and_reads_it_as_metres_on_auto(tmp_path, capsys):
     from test_cli_register import KARG
 
     from posereg.synth.objects import make_object
@@ -168,6 +168,10 @@ def test_register_warns_about_a_model_in_metres(tmp_path, capsys):
         "--K",
         KARG,
     ]
+    out = tmp_path / "pose.json"
+    assert main([*args, "--method", "icp", "--no-icp", "--out", str(out)]) == 0  # auto: 0.2 across is m
+    assert "mesh units" in capsys.readouterr().out and json.loads(out.read_text())["mesh_units"] == "m"
+    args += ["--mesh-units", "mm"]  # told mm, as register read every mesh before --mesh-units
     assert main(args) == 2  # the masked depth is ~70 mm across, the mesh 0.2: refused, saying why
     err = capsys.readouterr().err
     assert "looks like metres" in err and "--force" in err and len(err.strip().splitlines()) == 1

@@ -66,7 +66,7 @@ LIES = {  # case → (mask, model, options, the file the line names); forced, ea
     "intrinsics with no depth scale": (None, None, ["--K", KARG], "depth"),
     "inverted mask": ("inverted.png", None, ["--camera", "camera.json"], "mask"),
     "16 px mask off the object": ("patch.png", None, ["--camera", "camera.json"], "mask"),
-    "mesh in cm": (None, "model_cm.ply", ["--camera", "camera.json"], "mask"),
+    "mesh in cm told mm": (None, "model_cm.ply", ["--camera", "camera.json", "--mesh-units", "mm"], "mask"),
 }
 
 

@@ -469,3 +469,152 @@ def write_model_ply(
     data = mesh.export(file_type="ply")
     with atomic_write(path, "wb") as f:
         f.write(data)
+
+
+# --- depth and mesh files in other units (register: --depth-units, --mesh-units) --------------------------
+
+MM_PER = {"mm": 1.0, "cm": 10.0, "m": 1000.0}  # millimetres per unit
+# A float depth's median below this many units is metres (no depth sensor sees 20 m), at or above
+# DEPTH_MM_FROM it is mm (nothing is seen nearer than 10 cm); between, the values cannot tell.
+DEPTH_METRES_BELOW, DEPTH_MM_FROM = 20.0, 100.0
+_MAGIC = {b"\x89PNG": "PNG", b"II*\x00": "TIFF", b"MM\x00*": "TIFF", b"\x93NUM": "NPY", b"v/1\x01": "EXR"}
+
+
+def _depth_array(path: Path) -> tuple[np.ndarray, str]:
+    """The stored depth array and its format (PNG, TIFF, NPY; EXR is refused: no reader here)."""
+    if not path.is_file():
+        raise input_error(path, "image not found")
+    with open(path, "rb") as f:
+        kind = _MAGIC.get(f.read(4), "image")
+    if kind == "NPY":
+        try:
+            a = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as e:
+            raise input_error(path, f"unreadable NPY ({e})") from None
+        if a.ndim == 3 and a.shape[2] == 1:
+            a = a[..., 0]
+        if a.ndim != 2 or a.dtype.kind not in "uif":
+            raise input_error(path, f"depth NPY must be a 2-D array of numbers, got {a.dtype} {a.shape}")
+        return a, kind
+    if kind == "EXR":
+        import cv2
+
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+        if img is None:
+            raise input_error(
+                path,
+                "cannot read EXR: this OpenCV is built without OpenEXR and imageio has no EXR reader "
+                "installed; save the depth as a 32-bit float TIFF or a .npy",
+            )
+        return (img if img.ndim == 2 else img[..., 0]), kind
+    return read_image(path), kind
+
+
+def read_depth_file(
+    path: str | Path, depth_scale: float = 1.0, units: str | None = None, scale_given: bool = False
+) -> tuple[np.ndarray, str, str]:
+    """A depth image → ((H, W) float32 mm, its units, how they were chosen); 0, NaN and inf are missing.
+
+    16-bit PNG or TIFF (and integer NPY): value × ``depth_scale`` in ``units`` (default mm). 32/64-bit float
+    TIFF, EXR or NPY: value in ``units``; None guesses from the median (DEPTH_METRES_BELOW, DEPTH_MM_FROM)."""
+    path = Path(path)
+    a, kind = _depth_array(path)
+    if a.ndim != 2:
+        raise input_error(path, f"depth must be a single-channel image, got {a.shape[2]} channels")
+    if a.dtype.kind in "ui":
+        if kind != "NPY" and a.dtype != np.uint16:
+            raise input_error(
+                path, f"depth must be a 16-bit PNG or TIFF, or a float TIFF or NPY, got {a.dtype}"
+            )
+        used, how = units or "mm", "--depth-units" if units else "integer depth: value × depth scale = mm"
+        depth = a.astype(np.float64) * depth_scale * MM_PER[used]
+    else:
+        if scale_given:
+            raise input_error(
+                path,
+                f"--depth-scale applies to integer depth; this {kind} holds floats: "
+                "give --depth-units mm|m instead",
+            )
+        depth = np.where(np.isfinite(a), a, 0.0).astype(np.float64)  # NaN, inf: no measurement
+        if np.any(depth < 0):
+            raise input_error(path, f"depth holds negative values (min {depth.min():.4g}): not a depth image")
+        valid = depth[depth > 0]
+        if units is not None:
+            used, how = units, "--depth-units"
+        elif len(valid) == 0:
+            used, how = "mm", "no valid pixel"
+        else:
+            med = float(np.median(valid))
+            if med < DEPTH_METRES_BELOW:
+                used = "m"
+            elif med >= DEPTH_MM_FROM:
+                used = "mm"
+            else:
+                raise input_error(
+                    path,
+                    f"cannot tell metres from mm: the float depth's median is {med:.4g} (m or mm?); give "
+                    "--depth-units m or --depth-units mm",
+                )
+            how = f"guessed from the float values (median {med:.4g}); --depth-units to choose"
+        depth = depth * MM_PER[used]
+    if not np.any(depth):
+        raise input_error(path, "depth image is all zero")
+    return depth.astype(np.float32), used, how
+
+
+MESH_METRES_BELOW, MESH_MM_FROM = 2.0, 50.0  # a mesh's diameter: < 2 is metres, ≥ 50 mm; between, ask
+
+
+def resolve_mesh_units(model: ObjectModel, units: str = "auto", fits=None) -> tuple[ObjectModel, str, str]:
+    """The model in mm → (it, its units, why). ``units`` mm, cm or m scales it; auto reads the
+    models_info.json beside the mesh (its diameter is mm), else the mesh's size d: < 2 is m, ≥ 50 is mm,
+    between, the one unit whose size ``fits`` (diameter mm → bool: can the masked depth show it) accepts."""
+    import dataclasses
+
+    path, d = model.path, model.diameter
+    if units != "auto":
+        used, how = units, "--mesh-units"
+    else:
+        used, how = _units_from_info(model)
+        if used is None:
+            if d < MESH_METRES_BELOW:
+                used, how = "m", f"{how}the mesh is {d:.3g} across: metres"
+            elif d >= MESH_MM_FROM:
+                used, how = "mm", f"{how}the mesh is {d:.4g} across: mm"
+            else:
+                ok = [u for u in ("mm", "cm", "m") if fits is not None and fits(d * MM_PER[u])]
+                if len(ok) != 1:
+                    why = "none fits" if not ok else f"{' and '.join(ok)} both fit"
+                    raise input_error(
+                        path,
+                        f"cannot tell the mesh's units: it is {d:.3g} across (mm, cm or m?) and against the "
+                        f"masked depth {why}; give --mesh-units mm|cm|m",
+                    )
+                used, how = ok[0], f"{how}the mesh is {d:.3g} across; only {ok[0]} fits the masked depth"
+    f = MM_PER[used]
+    if f == 1.0:
+        return model, used, how
+    return dataclasses.replace(model, vertices=model.vertices * f, diameter=d * f), used, how
+
+
+def _units_from_info(model: ObjectModel) -> tuple[str | None, str]:
+    """The units a models_info.json beside the mesh implies (its diameter / the mesh's ≈ 1, 10, 1000)."""
+    import re
+
+    info_path = model.path.parent / "models_info.json"
+    if not info_path.is_file():
+        return None, ""
+    info = read_models_info(info_path)
+    m = re.fullmatch(r"obj_(\d+)", model.path.stem)
+    entry = info.get(int(m[1])) if m else None
+    if entry is None:
+        return None, f"{info_path.name} has no entry for {model.path.name}; "
+    ratio = entry["diameter"] / model.diameter
+    for u, f in MM_PER.items():
+        if 1.0 / UNITS_RATIO_MAX <= ratio / f <= UNITS_RATIO_MAX:
+            return u, f"{info_path} (diameter {entry['diameter']:.4g} mm)"
+    raise input_error(
+        model.path,
+        f"cannot tell the mesh's units: it is {model.diameter:.4g} across and {info_path} says "
+        f"{entry['diameter']:.4g} mm ({ratio:.3g}×, not 1, 10 or 1000); give --mesh-units mm|cm|m",
+    )

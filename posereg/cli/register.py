@@ -1,7 +1,8 @@
 """``posereg register``: the pose of one object in one frame (depth + mask + model + intrinsics).
 
-posereg register DEPTH.png MASK.png MODEL.ply (--K fx,fy,cx,cy | --camera scene_camera.json[:IM_ID])
-    [--depth-scale S] [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--no-icp]
+posereg register DEPTH MASK.png MODEL (--K fx,fy,cx,cy | --camera CAMERA_FILE[:IM_ID] [--undistorted])
+    [--depth-scale S] [--depth-units mm|m] [--mesh-units auto|mm|cm|m] [--pose-units mm|m]
+    [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--no-icp]
 
 With no --method / --checkpoint it runs the shipped DCP-MN weights, 24 rotation hypotheses and ICP.
     [--init pose.json] [--out pose.json] [--overlay out.png] [--rgb RGB.png]
@@ -25,32 +26,29 @@ from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, write_json
 
 
-def parse_camera(K: str | None, camera: str | None, depth_scale: float | None = None) -> Camera:
-    """``--K fx,fy,cx,cy`` (or 9 numbers) or ``--camera scene_camera.json[:IM_ID]`` → Camera
-    (``depth_scale``, --depth-scale, overrides the camera file's)."""
+def parse_camera(
+    K: str | None, camera: str | None, depth_scale: float | None = None, undistorted: bool = False
+) -> tuple[Camera, str]:
+    """``--K fx,fy,cx,cy`` (or 9 numbers) or ``--camera FILE[:IM_ID]`` (a BOP scene_camera, a ROS CameraInfo
+    YAML / JSON or a RealSense intrinsics JSON: :func:`posereg.cameras.read_camera`) → (Camera, its format);
+    ``depth_scale``, --depth-scale, overrides the camera file's. Non-zero distortion needs ``undistorted``."""
+    from posereg import cameras
+
     if (K is None) == (camera is None):
-        raise PoseregError(
-            "give the intrinsics with exactly one of --K fx,fy,cx,cy or --camera scene_camera.json"
-        )
+        raise PoseregError("give the intrinsics with exactly one of --K fx,fy,cx,cy or --camera CAMERA_FILE")
     if K is not None:
         try:
             values = [float(v) for v in K.replace(" ", ",").split(",") if v]
         except ValueError:
             raise input_error("--K", f"{K!r} is not a comma-separated list of numbers") from None
-        return Camera(io.parse_K(values, "--K"))
+        return Camera(io.parse_K(values, "--K")), "--K"
     path, im = split_camera(camera)
-    cams = io.read_scene_camera(path, depth_scale)
-    if im:
-        try:
-            im_id = int(im)
-        except ValueError:
-            raise input_error(path, f"image id {im!r} is not an integer") from None
-        if im_id not in cams:
-            raise input_error(path, f"no image {im_id} (has {', '.join(map(str, sorted(cams)[:10]))})")
-        return cams[im_id]
-    if len(cams) != 1:
-        raise input_error(path, f"holds {len(cams)} images: choose one with {path}:IM_ID")
-    return next(iter(cams.values()))
+    found = cameras.read_camera(path, im, depth_scale)
+    cameras.check_distortion(found, path, undistorted)
+    cam = found.camera
+    if depth_scale is not None:
+        cam = Camera(cam.K, depth_scale, cam.width, cam.height)
+    return cam, found.format
 
 
 def split_camera(camera: str) -> tuple[str, str]:
@@ -108,8 +106,11 @@ def read_init(path: Path) -> np.ndarray:
     off = float(np.abs(R.T @ R - np.eye(3)).max())
     if off > ROTATION_TOL or np.linalg.det(R) <= 0:
         raise input_error(path, f"R is not a rotation (|RᵀR − I| = {off:.3g}, det = {np.linalg.det(R):.3g})")
+    units = d.get("pose_units", "mm")
+    if units not in io.MM_PER:
+        raise input_error(path, f"pose_units {units!r} is not mm, cm or m")
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
+    T[:3, :3], T[:3, 3] = R, t * io.MM_PER[units]
     return T
 
 
@@ -124,14 +125,17 @@ def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
     return q if q[0] >= 0 else -q
 
 
-def pose_record(res, method: str, files: dict[str, str]) -> dict:
-    """The JSON written by --out: pose (model→camera, mm), BOP-style fields, score, matches, timings."""
+def pose_record(res, method: str, files: dict[str, str], pose_units: str = "mm") -> dict:
+    """The JSON written by --out: pose (model→camera; t in ``pose_units``), BOP-style fields, score, matches,
+    timings."""
+    t = np.asarray(res.t, np.float64).ravel() / io.MM_PER[pose_units]  # (3,)
     return {
         "method": method,
         "R": np.asarray(res.R).tolist(),
-        "t": np.asarray(res.t).tolist(),
+        "t": t.tolist(),
         "cam_R_m2c": np.asarray(res.R).ravel().tolist(),
-        "cam_t_m2c": np.asarray(res.t).ravel().tolist(),
+        "cam_t_m2c": t.tolist(),
+        "pose_units": pose_units,
         "q_wxyz": quaternion_wxyz(np.asarray(res.R)).tolist(),
         "score": float(res.score),
         "reliable": bool(res.reliable),
@@ -145,19 +149,53 @@ def pose_record(res, method: str, files: dict[str, str]) -> dict:
 
 @app.command()
 def register(
-    depth: Path = typer.Argument(..., help="Depth PNG (uint16; value × depth scale = mm)."),
+    depth: Path = typer.Argument(
+        ...,
+        help="Depth: a 16-bit PNG or TIFF (value × depth scale = mm), or a 32-bit float TIFF or NPY in "
+        "--depth-units; NaN, inf and 0 are missing.",
+    ),
     mask: Path = typer.Argument(
         ...,
         help="Instance mask PNG (non-zero = object), same size as the depth; or a BOP detections JSON "
         "(COCO RLE segmentations; pick one with --detection-index).",
     ),
-    model: Path = typer.Argument(..., help="Object model PLY (mm)."),
+    model: Path = typer.Argument(..., help="Object model: PLY, OBJ, STL or GLB, in --mesh-units."),
     K: str = typer.Option(None, "--K", help="Intrinsics fx,fy,cx,cy (or 9 numbers, row-major)."),
-    camera: str = typer.Option(None, "--camera", help="scene_camera.json[:IM_ID] (K and depth_scale)."),
-    depth_scale: float = typer.Option(
-        None, "--depth-scale", help="mm per depth unit (default 1, or the camera's)."
+    camera: str = typer.Option(
+        None,
+        "--camera",
+        help="A camera file: BOP scene_camera.json[:IM_ID] (K and depth_scale), a ROS CameraInfo YAML or "
+        "JSON, or a RealSense intrinsics JSON (fx, fy, ppx, ppy, coeffs); told apart by content.",
     ),
-    init: Path = typer.Option(None, "--init", help="Initial pose JSON (R, t mm), e.g. a previous --out."),
+    undistorted: bool = typer.Option(
+        False,
+        "--undistorted",
+        help="The depth is already undistorted: accept a camera with non-zero distortion coefficients "
+        "(posereg uses the pinhole K only; without this they are refused).",
+    ),
+    depth_units: str = typer.Option(
+        None,
+        "--depth-units",
+        help="mm | m: what a depth value (times the depth scale, for integer images) measures (default: mm "
+        "for integer images; for float images guessed from the values' range, and said).",
+    ),
+    mesh_units: str = typer.Option(
+        "auto",
+        "--mesh-units",
+        help="mm | cm | m | auto: the model's units. auto: the models_info beside the mesh, else its size "
+        "(under 2 across: m; 50 or more: mm; between, the one unit the masked depth fits).",
+    ),
+    pose_units: str = typer.Option(
+        "mm", "--pose-units", help="mm | m: the units of t and cam_t_m2c in the --out pose."
+    ),
+    depth_scale: float = typer.Option(
+        None,
+        "--depth-scale",
+        help="Integer depth: --depth-units (mm) per stored unit (default 1, or the camera's).",
+    ),
+    init: Path = typer.Option(
+        None, "--init", help="Initial pose JSON (R, t in mm or its pose_units), e.g. a previous --out."
+    ),
     detection_index: int = typer.Option(
         None, "--detection-index", help="MASK is a detections JSON: use its entry I (0-based)."
     ),
@@ -213,6 +251,13 @@ def register(
         raise input_error("--min-score", f"must lie in [0, 1] (scores do), got {min_score}")
     if depth_scale is not None and (not np.isfinite(depth_scale) or depth_scale <= 0):
         raise input_error("--depth-scale", f"must be positive, got {depth_scale}")
+    for option, value, allowed in (
+        ("--depth-units", depth_units, (None, "mm", "m")),
+        ("--mesh-units", mesh_units, ("auto", "mm", "cm", "m")),
+        ("--pose-units", pose_units, ("mm", "m")),
+    ):
+        if value not in allowed:
+            raise input_error(option, f"{value!r} is not one of {', '.join(a for a in allowed if a)}")
     reads = [("DEPTH", depth), ("MASK", mask), ("MODEL", model), ("--init", init), ("--rgb", rgb)]
     reads += [("--camera", None if camera is None else Path(split_camera(camera)[0]))]
     outputs.check(
@@ -226,10 +271,14 @@ def register(
     for path, what in ((out, "--out"), (overlay, "--overlay")):
         if path is not None:
             check_output(path, what)
-    cam = parse_camera(K, camera, depth_scale)
+    cam, cam_format = parse_camera(K, camera, depth_scale, undistorted)
     scale = depth_scale if depth_scale is not None else cam.depth_scale
-    depth_mm = io.read_depth(depth, scale)  # (H, W) mm
-    io.check_K(cam.K, depth_mm.shape[1], depth_mm.shape[0], "--K" if K is not None else camera)
+    depth_mm, depth_used, depth_how = io.read_depth_file(depth, scale, depth_units, depth_scale is not None)
+    cam_where = "--K" if K is not None else split_camera(camera)[0]
+    h, w = depth_mm.shape
+    if (cam.width, cam.height) != (None, None) and (cam.width, cam.height) != (w, h):
+        raise input_error(cam_where, f"the camera is {cam.width}x{cam.height}, the depth {depth} is {w}x{h}")
+    io.check_K(cam.K, w, h, "--K" if K is not None else camera)
     det_score = None
     if mask.suffix.lower() == ".json":
         mask_b, det = _detection(mask, detection_index, depth_mm.shape)
@@ -242,7 +291,12 @@ def register(
     if not mask_b.any():
         raise input_error(mask, "mask is empty")
     obj = io.read_model(model, 0)
-    metres = io.model_units_warning(obj)
+    metres = io.model_units_warning(obj) if mesh_units == "mm" else None
+
+    def fits(diameter_mm: float) -> bool:
+        return implausible(depth_mm, mask_b, cam.K, diameter_mm) is None
+
+    obj, mesh_used, mesh_how = io.resolve_mesh_units(obj, mesh_units, fits)
     warnings = [metres] if metres is not None else []
     T0 = read_init(init) if init is not None else None
     image = io.read_colour(rgb, depth_mm.shape) if rgb is not None else None  # (H, W, 3)
@@ -293,11 +347,17 @@ def register(
     table = Table(title=f"{meth.name}: {model.name} in {depth.name}", show_header=False)
     R = np.asarray(res.R)
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))
-    table.add_row("t (mm)", " ".join(f"{v:.2f}" for v in res.t))
+    t_out = np.asarray(res.t, np.float64).ravel() / io.MM_PER[pose_units]  # (3,) in --pose-units
+    table.add_row(
+        f"t ({pose_units})", " ".join(f"{v:.2f}" if pose_units == "mm" else f"{v:.5f}" for v in t_out)
+    )
     table.add_row(
         "score", f"{res.score:.4f}" + ("" if res.reliable else f" [yellow]unreliable: {res.reason}[/]")
     )
     table.add_row("colour", "matched (--rgb)" if colour_used else "not used (depth only)")
+    table.add_row("depth units", f"{depth_used} ({depth_how})")
+    table.add_row("mesh units", f"{mesh_used} ({mesh_how})")
+    table.add_row("camera", cam_format)
     table.add_row("matches", "-" if res.matches is None else str(len(res.matches)))
     table.add_row("time (ms)", ", ".join(f"{k} {1000 * v:.1f}" for k, v in res.timings.items()))
     table.add_row("total (ms)", f"{1000 * sum(res.timings.values()):.1f}")
@@ -307,7 +367,10 @@ def register(
     if rgb is not None:
         files["rgb"] = str(rgb)
     if out is not None:
-        write_json(out, {**pose_record(res, meth.name, files), "colour": colour_used, "warnings": warnings})
+        units = {"depth_units": depth_used, "depth_units_from": depth_how, "mesh_units": mesh_used}
+        units |= {"mesh_units_from": mesh_how, "camera_format": cam_format}
+        record = pose_record(res, meth.name, files, pose_units)
+        write_json(out, {**record, **units, "colour": colour_used, "warnings": warnings})
         console.print(f"pose written to {out}")
     if overlay is not None:
         from posereg.viz import write_overlay
