@@ -14,6 +14,7 @@ import trimesh
 from test_cli_register import KARG, R_GT, T_GT, H, K, W, frame  # noqa: F401 (frame: the fixture)
 
 from posereg.bop import io
+from posereg.cameras import read_camera
 from posereg.cli import main
 from posereg.geometry.transforms import axis_angle
 
@@ -197,3 +198,164 @@ def test_each_mesh_format_and_unit_gives_the_ply_s_pose(case, fr, init, referenc
     assert pose["mesh_units"] == used == got and why in pose["mesh_units_from"], pose["mesh_units_from"]
     assert "mesh units" in capsys.readouterr().out
     _same_pose(pose, reference)
+
+
+def test_mesh_units_that_cannot_be_resolved_are_one_line_and_exit_2(fr, tmp_path, capsys):
+    base = [fr["depth"], fr["mask"]]
+    opts = ["--K", KARG, "--depth-scale", 0.1, "--method", "icp", "--no-icp"]
+    mm = io.read_model(fr["model"], 1).diameter
+    odd = tmp_path / "odd.stl"  # 2.5 across: a 2.5 mm, 2.5 cm or 2.5 m object; the 200 mm drill fits none
+    ply = trimesh.load(fr["model"], process=False)
+    odd_mesh = trimesh.Trimesh(ply.vertices * 2.5 / mm, ply.faces, process=False)
+    odd.write_bytes(odd_mesh.export(file_type="stl"))
+    _one_line_exit_2(["register", *base, odd, *opts], capsys, str(odd), "cannot tell the mesh's", "none fits")
+    assert _run(["register", *base, odd, *opts, "--mesh-units", "cm", "--force"]) == 0  # told: registered
+    capsys.readouterr()
+    (tmp_path / "b").mkdir()
+    stl = _mesh(fr, tmp_path / "b", "obj_000001.stl", "m")
+    info = {"1": {"diameter": 3.0 * mm}}  # 3000× the mesh's size: not 1, 10 or 1000
+    io.write_json(tmp_path / "b" / "models_info.json", info)
+    _one_line_exit_2(["register", *base, stl, *opts], capsys, str(stl), "models_info.json says", "3e+03")
+    bad = ["register", *base, stl, *opts, "--mesh-units", "inch"]
+    _one_line_exit_2(bad, capsys, "--mesh-units", "'inch'")
+
+
+# --- cameras ----------------------------------------------------------------------------------------------
+
+FX, FY, CX, CY = (float(v) for v in KARG.split(","))
+ROS1_YAML = f"""header:
+  seq: 42
+  stamp:
+    secs: 1700000000
+    nsecs: 5
+  frame_id: "camera_depth_optical_frame"
+height: {H}
+width: {W}
+distortion_model: "plumb_bob"
+D: [0.0, 0.0, 0.0, 0.0, 0.0]
+K: [{FX}, 0.0, {CX}, 0.0, {FY}, {CY}, 0.0, 0.0, 1.0]
+R: [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+P: [{FX}, 0.0, {CX}, 0.0, 0.0, {FY}, {CY}, 0.0, 0.0, 0.0, 1.0, 0.0]
+binning_x: 0
+binning_y: 0
+roi:
+  x_offset: 0
+  y_offset: 0
+  height: 0
+  width: 0
+  do_rectify: False
+---
+"""
+ROS2_YAML = (  # ros2 topic echo: lower-case keys, block lists at the key's indent
+    f"header:\n  stamp:\n    sec: 1\n    nanosec: 2\n  frame_id: camera\nheight: {H}\nwidth: {W}\n"
+    "distortion_model: plumb_bob\nd:\n"
+    + "- 0.0\n" * 5
+    + "k:\n"
+    + "".join(f"- {v}\n" for v in (FX, 0.0, CX, 0.0, FY, CY, 0.0, 0.0, 1.0))
+    + "r: []\nbinning_x: 0\n"
+)
+CALIBRATION_YAML = f"""# camera_calibration's output
+image_width: {W}
+image_height: {H}
+camera_name: depth
+camera_matrix:
+  rows: 3
+  cols: 3
+  data: [{FX}, 0, {CX}, 0, {FY}, {CY}, 0, 0, 1]
+distortion_model: plumb_bob
+distortion_coefficients:
+  rows: 1
+  cols: 5
+  data: [0, 0, 0, 0, 0]
+"""
+REALSENSE = {  # pyrealsense2's rs.intrinsics, as a JSON
+    "width": W,
+    "height": H,
+    "ppx": CX,
+    "ppy": CY,
+    "fx": FX,
+    "fy": FY,
+    "model": "distortion.inverse_brown_conrady",
+    "coeffs": [0.0, 0.0, 0.0, 0.0, 0.0],
+}
+ROS_JSON = {"height": H, "width": W, "distortion_model": "plumb_bob", "d": [0.0] * 5}
+ROS_JSON["k"] = [FX, 0.0, CX, 0.0, FY, CY, 0.0, 0.0, 1.0]
+
+
+def _camera_file(tmp: Path, kind: str) -> Path:
+    text = {
+        "ros1.yaml": ROS1_YAML,
+        "ros2.yaml": ROS2_YAML,
+        "calibration.yaml": CALIBRATION_YAML,
+        "realsense.json": json.dumps(REALSENSE, indent=2),
+        "camera_info.json": json.dumps(ROS_JSON),
+        "scene_camera.json": json.dumps({"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}}),
+    }[kind]
+    p = tmp / kind
+    p.write_text(text)
+    return p
+
+
+CAMERAS = {
+    "ros1.yaml": "ros",
+    "ros2.yaml": "ros",
+    "calibration.yaml": "ros",
+    "realsense.json": "realsense",
+    "camera_info.json": "ros",
+    "scene_camera.json": "bop",
+}
+
+
+@pytest.mark.parametrize("kind", list(CAMERAS))
+def test_each_camera_file_gives_the_K_of_KARG_and_its_pose(kind, fr, init, reference, tmp_path):
+    path = _camera_file(tmp_path, kind)
+    cam = read_camera(path)
+    np.testing.assert_array_equal(cam.camera.K, io.parse_K([FX, FY, CX, CY]))  # the same numbers, printed
+    assert cam.format == CAMERAS[kind]
+    assert (cam.camera.width, cam.camera.height) == ((W, H) if kind != "scene_camera.json" else (None, None))
+    pose = _pose(fr, tmp_path, init, None, None, ("--camera", path), "--depth-scale", 0.1)
+    _same_pose(pose, reference)
+    assert pose["camera_format"] == CAMERAS[kind]
+
+
+def test_distortion_is_refused_unless_the_depth_is_undistorted_and_bad_cameras_are_one_line(
+    fr, init, reference, tmp_path, capsys
+):
+    common = [fr["depth"], fr["mask"], fr["model"], "--depth-scale", 0.1, "--method", "icp", "--no-icp"]
+    rs = tmp_path / "rs.json"
+    rs.write_text(json.dumps({**REALSENSE, "coeffs": [0.1, -0.05, 0.0, 0.0, 0.0]}))
+    _one_line_exit_2(["register", *common, "--camera", rs], capsys, str(rs), "non-zero", "--undistorted")
+    ros = tmp_path / "ros.yaml"
+    ros.write_text(ROS1_YAML.replace("D: [0.0, 0.0,", "D: [0.0, 0.01,"))
+    _one_line_exit_2(["register", *common, "--camera", ros], capsys, str(ros), "plumb_bob", "--undistorted")
+    pose = _pose(fr, tmp_path, init, None, None, ("--camera", rs), "--depth-scale", 0.1, "--undistorted")
+    _same_pose(pose, reference)  # told undistorted: the pinhole K, as --K
+    small = tmp_path / "small.json"
+    small.write_text(json.dumps({**REALSENSE, "width": 320, "height": 240}))
+    _one_line_exit_2(["register", *common, "--camera", small], capsys, str(small), "320x240", "640x480")
+    unknown = tmp_path / "what.json"
+    unknown.write_text(json.dumps({"focal": 600}))
+    _one_line_exit_2(["register", *common, "--camera", unknown], capsys, str(unknown), "not a camera file")
+    yaml = _camera_file(tmp_path, "ros1.yaml")
+    _one_line_exit_2(["register", *common, "--camera", f"{yaml}:3"], capsys, "only a BOP scene_camera")
+    broken = tmp_path / "broken.yaml"
+    broken.write_text("K: [1, 2\nthis line has no colon\n")
+    _one_line_exit_2(["register", *common, "--camera", broken], capsys, str(broken), "YAML line 2")
+
+
+# --- pose units -------------------------------------------------------------------------------------------
+
+
+def test_pose_units_m_writes_t_in_metres_and_reads_back_as_init(fr, init, reference, tmp_path, capsys):
+    pose = _pose(fr, tmp_path, init, None, None, ("--K", KARG), "--pose-units", "m")
+    assert pose["pose_units"] == "m" and reference["pose_units"] == "mm"
+    np.testing.assert_allclose(pose["t"], np.array(reference["t"]) / 1000.0, rtol=1e-12)
+    np.testing.assert_allclose(pose["cam_t_m2c"], np.array(reference["cam_t_m2c"]) / 1000.0, rtol=1e-12)
+    np.testing.assert_allclose(pose["R"], reference["R"], atol=0)
+    assert "t (m)" in capsys.readouterr().out
+    back = tmp_path / "back.json"  # the metres pose as --init: ICP starts where it ended, in mm
+    io.write_json(back, {k: pose[k] for k in ("R", "t", "pose_units")})
+    again = _pose(fr, tmp_path, back)
+    _same_pose(again, reference)
+    args = ["register", fr["depth"], fr["mask"], fr["model"], "--K", KARG, "--pose-units", "km"]
+    _one_line_exit_2(args, capsys, "--pose-units", "'km'")
