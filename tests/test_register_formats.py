@@ -14,6 +14,7 @@ import trimesh
 from test_cli_register import KARG, R_GT, T_GT, H, K, W, frame  # noqa: F401 (frame: the fixture)
 
 from posereg.bop import io
+from posereg.bop.types import ObjectModel
 from posereg.cameras import read_camera
 from posereg.cli import main
 from posereg.geometry.transforms import axis_angle
@@ -359,3 +360,56 @@ def test_pose_units_m_writes_t_in_metres_and_reads_back_as_init(fr, init, refere
     _same_pose(again, reference)
     args = ["register", fr["depth"], fr["mask"], fr["model"], "--K", KARG, "--pose-units", "km"]
     _one_line_exit_2(args, capsys, "--pose-units", "'km'")
+
+
+# --- the README's camera example --------------------------------------------------------------------------
+
+
+def test_the_readme_s_realsense_example_runs_as_written(tmp_path, monkeypatch, capsys):
+    """The README's intrinsics JSON and register command, verbatim, on a rendered frame of the test drill
+    written as a RealSense user has it: float32 metres in a TIFF, the STL in metres."""
+    import re
+    import shlex
+
+    from posereg.geometry.render import DepthRenderer
+    from posereg.geometry.transforms import rotation_error_deg
+    from posereg.synth.objects import make_object
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    section = text[text.index("A RealSense frame end to end") :]
+    intrinsics = re.search(r"```json\n(.*?)```", section, re.S)[1]
+    command = re.search(r"```bash\n(.*?)```", section, re.S)[1]
+    argv = shlex.split(re.sub(r"#.*", "", command.replace("\\\n", " ")))
+    assert argv[:2] == ["posereg", "register"]
+    cam = read_camera_text(tmp_path, intrinsics)
+    mesh = make_object("drill", 200.0, np.random.default_rng(1))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    depth, label = DepthRenderer(cam.K, cam.width, cam.height).render([(V, F)], [(R_GT, T_GT)])
+    monkeypatch.chdir(tmp_path)
+    assert cv2.imwrite("depth.tiff", np.where(depth > 0, depth / 1000.0, np.nan).astype(np.float32))
+    io.write_mask(tmp_path / "mask.png", label == 0)
+    Path("part.stl").write_bytes(trimesh.Trimesh(V / 1000.0, F).export(file_type="stl"))
+    assert main(argv[1:]) == 0, capsys.readouterr().err
+    pose = json.loads(Path("pose.json").read_text())
+    assert pose["pose_units"] == "m" and pose["depth_units"] == "m" and pose["mesh_units"] == "m"
+    assert pose["camera_format"] == "realsense"
+    # a noise-free render: the pose is the GT to ICP's convergence (the test_cli_register bounds)
+    assert rotation_error_deg(np.array(pose["R"]), R_GT) < 2.0
+    assert np.linalg.norm(np.array(pose["t"]) * 1000.0 - T_GT) < 5.0
+
+
+def read_camera_text(tmp: Path, text: str):
+    p = tmp / "intrinsics.json"
+    p.write_text(text)
+    return read_camera(p).camera
+
+
+def test_a_small_mesh_in_mm_that_cm_would_also_fit_stays_mm():
+    """Between 2 and 50 across, mm wins when the masked depth fits it (as register read every mesh before)."""
+    V = np.array([[0, 0, 0], [30.0, 0, 0], [0, 30.0, 0], [0, 0, 30.0]])
+    F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
+    model = ObjectModel(1, V, F, float(np.linalg.norm(V[1] - V[2])), path=Path("part.stl"))
+    obj, used, how = io.resolve_mesh_units(model, "auto", lambda d: 10.0 < d < 1000.0)  # mm and cm fit
+    assert used == "mm" and obj.diameter == model.diameter and "cm too" in how
+    obj, used, how = io.resolve_mesh_units(model, "auto", lambda d: 100.0 < d < 1000.0)  # only cm fits
+    assert used == "cm" and obj.diameter == pytest.approx(10 * model.diameter) and "only cm" in how

@@ -568,7 +568,7 @@ MESH_METRES_BELOW, MESH_MM_FROM = 2.0, 50.0  # a mesh's diameter: < 2 is metres,
 def resolve_mesh_units(model: ObjectModel, units: str = "auto", fits=None) -> tuple[ObjectModel, str, str]:
     """The model in mm → (it, its units, why). ``units`` mm, cm or m scales it; auto reads the
     models_info.json beside the mesh (its diameter is mm), else the mesh's size d: < 2 is m, ≥ 50 is mm,
-    between, the one unit whose size ``fits`` (diameter mm → bool: can the masked depth show it) accepts."""
+    between, the unit whose size ``fits`` (diameter mm → bool: can the masked depth show it), mm first."""
     import dataclasses
 
     path, d = model.path, model.diameter
@@ -583,14 +583,15 @@ def resolve_mesh_units(model: ObjectModel, units: str = "auto", fits=None) -> tu
                 used, how = "mm", f"{how}the mesh is {d:.4g} across: mm"
             else:
                 ok = [u for u in ("mm", "cm", "m") if fits is not None and fits(d * MM_PER[u])]
-                if len(ok) != 1:
-                    why = "none fits" if not ok else f"{' and '.join(ok)} both fit"
+                if not ok:
                     raise input_error(
                         path,
                         f"cannot tell the mesh's units: it is {d:.3g} across (mm, cm or m?) and against the "
-                        f"masked depth {why}; give --mesh-units mm|cm|m",
+                        "masked depth none fits; give --mesh-units mm|cm|m",
                     )
-                used, how = ok[0], f"{how}the mesh is {d:.3g} across; only {ok[0]} fits the masked depth"
+                also = f" ({' and '.join(ok[1:])} too: --mesh-units to choose)" if len(ok) > 1 else ""
+                fit = f"only {ok[0]} fits" if len(ok) == 1 else f"{ok[0]}, posereg's own unit, fits{also}"
+                used, how = ok[0], f"{how}the mesh is {d:.3g} across; {fit} the masked depth"
     f = MM_PER[used]
     if f == 1.0:
         return model, used, how

@@ -183,7 +183,7 @@ def register(
         "auto",
         "--mesh-units",
         help="mm | cm | m | auto: the model's units. auto: the models_info beside the mesh, else its size "
-        "(under 2 across: m; 50 or more: mm; between, the one unit the masked depth fits).",
+        "(under 2 across: m; 50 or more: mm; between, the unit the masked depth fits, mm first).",
     ),
     pose_units: str = typer.Option(
         "mm", "--pose-units", help="mm | m: the units of t and cam_t_m2c in the --out pose."
