@@ -5,7 +5,11 @@ posereg register DEPTH MASK.png MODEL (--K fx,fy,cx,cy | --camera CAMERA_FILE[:I
     [--method dcp-mn --checkpoint RUN_DIR/best.pt] [--no-icp]
 
 With no --method / --checkpoint it runs the shipped DCP-MN weights, 24 rotation hypotheses and ICP.
-    [--init pose.json] [--out pose.json] [--overlay out.png] [--rgb RGB.png]
+    [--init pose.json] [--out pose.json] [--overlay out.png] [--rgb RGB.png] [--save-ply DIR]
+    [--min-score S] [--force]
+
+Inputs that disagree with each other (geometry/plausibility.py) are refused unless --force; a pose below
+--min-score or on too little depth is flagged ("reliable": false) and --min-score exits 3.
 """
 
 from __future__ import annotations
