@@ -41,6 +41,7 @@ from posereg.methods.turns import about, continuous_axes, model_turns
 from posereg.methods.verify import ColourMatch, MaskPull, Silhouette, align_batch, distinct, surface_fitness
 
 ICP_MODES = ("point", "plane")
+TARGET_POINTS = CloudParams().n_target  # a full target cloud: what the evidence's support is a share of
 
 
 class Refined(RegistrationMethod):
@@ -186,7 +187,7 @@ class Refined(RegistrationMethod):
         order = np.argsort(costs, kind="stable")
         rivals = [order[i] for i in self._distinct(refined[order], model)][1:]
         out["gap"] = float(min(costs[rivals[0]] - costs[order[0]], 1.0)) if rivals else 1.0
-        out["support"] = min(len(points) / CloudParams().n_target, 1.0)
+        out["support"] = min(len(points) / TARGET_POINTS, 1.0)
         return out
 
     def _distinct(self, poses: np.ndarray, model: ObjectModel) -> list[int]:

@@ -9,6 +9,7 @@ break any symmetry of the shape. Colours are sRGB uint8, as BOP models store the
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -107,8 +108,6 @@ def refine_to_budget(
     """:func:`refine` coarse to fine (edges ÷1.4 a step, from 1/16 of the size) down to ``edge_rel`` × the
     size (bbox diagonal), stopping at the last step within ``max_vertices`` (thin parts cost more). The
     result is kept per process by content, so a dataset generated again from the same objects refines once."""
-    import hashlib
-
     v, f = np.ascontiguousarray(vertices, np.float64), np.ascontiguousarray(faces, np.int64)
     key = hashlib.sha1(
         v.tobytes() + f.tobytes() + repr((v.shape, max_vertices, edge_rel)).encode()
