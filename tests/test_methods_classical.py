@@ -232,6 +232,9 @@ def test_refine_verifies_ranked_candidates(drill):
     rot, trans = errors(two, R)
     assert rot < 1.5 and trans < 3.0, (rot, trans)
     assert two.fitness > one.fitness
+    # the evidence's gap: no rival with one start (1.0); with two, how much worse the flip ranks than the pick
+    assert one.evidence["gap"] == 1.0 and 0.0 < two.evidence["gap"] < 1.0
+    assert two.score > one.score  # the calibrated score prefers the verified pose
     with pytest.raises(ValueError, match="candidates"):
         Refined(Ranked(flip), candidates=0)
 
