@@ -25,6 +25,7 @@ from posereg.geometry.transforms import axis_angle, diameter_of, kabsch
 TOLERANCE = 0.02  # × diameter: the largest distance off the surface a symmetry may move any sample
 _CONTINUOUS_ANGLES = (23.0, 61.0, 97.0, 151.0)  # degrees, no common divisor with the n-fold steps
 _MAX_FOLD = 12
+_PROBE = 200  # samples a candidate is first checked on: most fail there
 # share of samples that may land on an opposite-facing face: walls thinner than the tolerance and edges put
 # a few there under a true symmetry, a thin shell turned over puts many there
 FLIPPED_MAX = 0.1
@@ -79,15 +80,17 @@ class _Surface:
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(t)
 
-    def deviation(self, T: np.ndarray) -> tuple[float, float]:
+    def deviation(self, T: np.ndarray, first: int | None = None) -> tuple[float, float]:
         """For the samples moved by T (4, 4): the largest distance (mm) from the surface, and the share
         that lands on a face turned the other way (a thin shell's inside is not its outside: a bowl turned
-        over lies within a wall's thickness of itself)."""
-        moved = self.points @ T[:3, :3].T + T[:3, 3]
+        over lies within a wall's thickness of itself). ``first``: only that many samples (they are drawn
+        at random, so their largest distance is a lower bound that already rejects most candidates)."""
+        points = self.points[:first]
+        moved = points @ T[:3, :3].T + T[:3, 3]
         near = self.scene.compute_closest_points(o3d.core.Tensor(moved.astype(np.float32)))
         d = np.linalg.norm(near["points"].numpy() - moved, axis=1)  # (S,)
         faces = near["primitive_ids"].numpy().astype(np.int64)
-        facing = np.einsum("ij,ij->i", self.normals @ T[:3, :3].T, self.face_normals[faces])  # (S,)
+        facing = np.einsum("ij,ij->i", self.normals[:first] @ T[:3, :3].T, self.face_normals[faces])  # (S,)
         return float(d.max()), float((facing < -0.5).mean())
 
     def refine(self, T: np.ndarray, steps: int = 6) -> np.ndarray:
@@ -207,12 +210,16 @@ def find_symmetries(
     tol = tolerance * s.diameter
 
     def ok(T: np.ndarray) -> bool:
+        if s.deviation(T, _PROBE)[0] > tol:  # the same verdict as all samples', at a tenth of the cost
+            return False
         dist, flipped = s.deviation(T)
         return dist <= tol and flipped <= FLIPPED_MAX
 
     def fit(R: np.ndarray) -> np.ndarray | None:
         """The symmetry near rotation R about the centroid (refined when nearly one), or None."""
         T = _about_centre(R, s.centre)
+        if s.deviation(T, _PROBE)[0] > 5.0 * tol:
+            return None
         dist, flipped = s.deviation(T)
         if dist <= tol and flipped <= FLIPPED_MAX:
             return T
