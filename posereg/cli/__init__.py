@@ -6,6 +6,7 @@ User errors (:class:`~posereg.errors.PoseregError`) print one line on stderr and
 
 from __future__ import annotations
 
+import functools
 import importlib
 import sys
 
@@ -32,10 +33,16 @@ for _name in _COMMANDS:
     importlib.import_module(f"posereg.cli.{_name}")
 
 
+@functools.cache
+def _command() -> typer.core.TyperGroup:
+    """The click command Typer makes of ``app``: built once (~25 ms), not at every call of :func:`main`."""
+    return typer.main.get_command(app)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``posereg`` console script; returns the exit code."""
     try:
-        rv = app(args=argv, standalone_mode=False, prog_name="posereg")
+        rv = _command().main(args=argv, standalone_mode=False, prog_name="posereg")
         return int(rv) if isinstance(rv, int) else 0
     except PoseregError as e:
         err_console.print(f"[bold red]error:[/] {e}", highlight=False, soft_wrap=True)
