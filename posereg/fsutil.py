@@ -8,6 +8,7 @@ version intact (``os.replace`` is atomic on POSIX within one filesystem). The fi
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import json
 import os
 import tempfile
@@ -33,6 +34,23 @@ def umask() -> int:
     return mask
 
 
+_ONE_SYNC = contextvars.ContextVar("posereg_one_sync", default=False)
+
+
+@contextlib.contextmanager
+def one_sync() -> Iterator[None]:
+    """Atomic writes inside skip their own fsync; one ``os.sync()`` when the block ends without an error
+    makes them all durable at once. For a folder built out of sight and moved into place when complete
+    (a generated dataset): a kill still leaves no half-written file, and per-file fsyncs cost more than
+    the writing."""
+    token = _ONE_SYNC.set(True)
+    try:
+        yield
+    finally:
+        _ONE_SYNC.reset(token)
+    os.sync()
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-8") -> Iterator[IO[Any]]:
     """Open a temporary sibling of ``path`` for writing; rename it over ``path`` on success."""
@@ -45,7 +63,8 @@ def atomic_write(path: str | Path, mode: str = "w", encoding: str | None = "utf-
         with os.fdopen(fd, mode, encoding=None if binary else encoding) as f:
             yield f
             f.flush()
-            os.fsync(f.fileno())
+            if not _ONE_SYNC.get():
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -23,6 +23,7 @@ import numpy as np
 from posereg import outputs
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError, input_error
+from posereg.fsutil import one_sync
 from posereg.geometry.render import DepthRenderer
 from posereg.synth import layout, meshes, placement, render
 from posereg.synth import scene as scenes
@@ -274,22 +275,24 @@ def _write_dataset(
             progress(done[0], total)
 
     try:
-        write_models(stage, gen.models, models_dir)
-        outputs.mark(stage, "synthetic BOP dataset")
-        write_camera(stage, LM_K, IMAGE_SIZE)
-        splits: dict[str, dict] = {}
-        targets: list[dict] = []
-        for split, (n_scenes, n_images) in plan.items():
-            n_inst = 0
-            for scene_id in range(n_scenes):
-                n, t = gen.write_scene(stage / split / f"{scene_id:06d}", split, scene_id, n_images, on_image)
-                n_inst, targets = n_inst + n, targets + t
-            splits[split] = {"scenes": n_scenes, "images": n_scenes * n_images, "instances": n_inst}
-        if "test" in plan:
-            write_targets(stage, targets)
-            if bop24_targets:
-                n_scenes, n_images = plan["test"]
-                write_image_targets(stage, [(s, i) for s in range(n_scenes) for i in range(n_images)])
+        with one_sync():  # nothing reads the stage before it is moved into place: one sync for every file
+            write_models(stage, gen.models, models_dir)
+            outputs.mark(stage, "synthetic BOP dataset")
+            write_camera(stage, LM_K, IMAGE_SIZE)
+            splits: dict[str, dict] = {}
+            targets: list[dict] = []
+            for split, (n_scenes, n_images) in plan.items():
+                n_inst = 0
+                for scene_id in range(n_scenes):
+                    scene_dir = stage / split / f"{scene_id:06d}"
+                    n, t = gen.write_scene(scene_dir, split, scene_id, n_images, on_image)
+                    n_inst, targets = n_inst + n, targets + t
+                splits[split] = {"scenes": n_scenes, "images": n_scenes * n_images, "instances": n_inst}
+            if "test" in plan:
+                write_targets(stage, targets)
+                if bop24_targets:
+                    n_scenes, n_images = plan["test"]
+                    write_image_targets(stage, [(s, i) for s in range(n_scenes) for i in range(n_images)])
         replace_dir(stage, out)
     except BaseException:
         shutil.rmtree(stage, ignore_errors=True)
