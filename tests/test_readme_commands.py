@@ -4,8 +4,11 @@ its first line makes, and a newcomer's first pose on the shared LM-O frame (skip
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
+import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -46,10 +49,37 @@ def test_the_groups_cover_every_readme_example_in_order():
     assert [a[0] for a in EXAMPLES] == ["synth", *[c for g in GROUPS for c in g]]
 
 
+@pytest.fixture(scope="session")
+def readme_work(tmp_path_factory) -> Path:
+    """The ``work/`` folder after the block's first line, run once for every group (and every parallel
+    worker: the first to take the lock runs it, the others wait for its ``done`` file)."""
+    shared = tmp_path_factory.getbasetemp().parent / "readme-examples"  # common to pytest-xdist's workers
+    shared.mkdir(exist_ok=True)
+    done = shared / "done"
+    try:
+        (shared / "lock").mkdir()
+    except FileExistsError:
+        deadline = time.monotonic() + 300
+        while not done.exists():
+            assert time.monotonic() < deadline, "the worker running the README's first line did not finish"
+            time.sleep(0.1)
+    else:
+        cwd = os.getcwd()
+        os.chdir(shared)
+        try:
+            rc = main(EXAMPLES[0])
+        finally:
+            os.chdir(cwd)
+        done.write_text(str(rc))
+    assert done.read_text() == "0", f"the README's first line failed: posereg {shlex.join(EXAMPLES[0])}"
+    return shared / "work"
+
+
 @pytest.mark.parametrize("group", GROUPS, ids=["-".join(g) for g in GROUPS])
-def test_every_readme_example_runs_on_the_synthetic_data(group, tmp_path, monkeypatch, capsys):
+def test_every_readme_example_runs_on_the_synthetic_data(group, readme_work, tmp_path, monkeypatch, capsys):
+    shutil.copytree(readme_work, tmp_path / "work")  # each group writes beside the dataset, on its own copy
     monkeypatch.chdir(tmp_path)
-    for argv in [EXAMPLES[0], *[a for a in EXAMPLES if a[0] in group]]:
+    for argv in [a for a in EXAMPLES if a[0] in group]:
         assert main(argv) == 0, (argv, capsys.readouterr().err)
     if "evaluate" in group:
         assert (
