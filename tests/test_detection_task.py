@@ -196,6 +196,15 @@ def test_per_sensor_split_end_to_end(root, oracle_csv, tmp_path):
     assert {k: scores[k] for k in KEYS} == {k: expected[k] for k in KEYS}
 
 
+def test_a_metrics_subset_on_the_detection_task_is_refused(root, oracle_csv, tmp_path, capsys):
+    argv = ["evaluate", str(oracle_csv), "--root", str(root), "--out", str(tmp_path / "ev")]
+    assert main([*argv, "--metrics", "mssd"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: --metrics applies to the localization task") and "\n" not in err
+    assert not (tmp_path / "ev").exists()
+    assert main([*argv, "--metrics", "rot,trans,add,vsd,mssd,mspd"]) == 0  # the default, spelled out
+
+
 def test_the_detector_time_is_added_only_when_asked(root, tmp_path):
     dets = tmp_path / "dets.json"
     _detections(root, dets, {(0, 0): 0.9, (0, 1): 0.3})

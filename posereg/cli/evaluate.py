@@ -122,7 +122,9 @@ class EvaluateSettings:
         everyday=True,
     )
     per_object: bool = setting(False, "Also print a per-object table.", flag="--per-object", everyday=True)
-    metrics: str = setting(",".join(ALL_METRICS), f"Comma-separated subset of {','.join(ALL_METRICS)}.")
+    metrics: str = setting(
+        ",".join(ALL_METRICS), f"Comma-separated subset of {','.join(ALL_METRICS)} (localization task)."
+    )
     workers: int = workers("compute the errors (processes)")
     draws: int = setting(
         DRAWS,
@@ -191,6 +193,11 @@ def evaluate_cmd(
     ds = BopDataset(root, dataset, models_info, sensor=sensor)
     console.print(ds.preset_note(split), highlight=False, soft_wrap=True)
     if ds.task(split, targets, task) == "detection":
+        if tuple(names) != ALL_METRICS:  # the task defines its metrics: a subset would score something else
+            raise PoseregError(
+                "--metrics applies to the localization task; the 6D detection task's mAPs are always "
+                "MSSD and MSPD (BOP 2024)"
+            )
         _evaluate_detection(results, ds, split, targets, workers, draws, seed, out, per_object)
         return 0
     all_scores: list[Scores] = []
