@@ -87,6 +87,17 @@ def test_flags_beat_the_config_file_and_set_beats_both(tmp_path, capsys):
     assert (s.preset, s.iterations, s.lr) == ("tiny", 9, 0.5)
 
 
+@pytest.mark.parametrize(
+    "command, missing",
+    [("register", "'depth'"), ("evaluate", "'results'"), ("prepare", "'dataset'"), ("track", "FRAMES")],
+)
+def test_show_config_needs_none_of_the_commands_arguments(command, missing, capsys):
+    out = _shown([command, "--seed", "7", "--show-config"], capsys)
+    assert "\nseed = 7\n" in f"\n{out}"  # the flags given are still read
+    assert main([command]) == 2  # without --show-config its arguments are still required
+    assert missing in capsys.readouterr().err
+
+
 def test_show_config_reads_back_to_the_same_settings(tmp_path, capsys):
     argv = ["train", "--preset", "tiny", "--render", "a", "--render", "b", "--no-online", "--workers", "2"]
     out = _shown([*argv, "--show-config"], capsys)

@@ -12,7 +12,7 @@ import typer
 from posereg import outputs
 from posereg.bop.results import read_text
 from posereg.cli.app import app, check_seed, console, err_console, progress_bar
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import PoseregError
 from posereg.fsutil import check_output_dir
 from posereg.metrics.bootstrap import DRAWS, DRAWS_RANGE, Interval, ar_difference, ar_interval
@@ -139,7 +139,7 @@ class EvaluateSettings:
     )
 
 
-@app.command("evaluate")
+@app.command("evaluate", cls=SettingsCommand)
 @with_settings(EvaluateSettings, "evaluate")
 def evaluate_cmd(
     settings: EvaluateSettings,

@@ -22,7 +22,7 @@ from rich.table import Table
 from posereg import outputs
 from posereg.bop.targets import read_task_targets
 from posereg.cli.app import app, check_seed, console, progress_bar
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import PoseregError, input_error
 from posereg.export import ExportOptions
 from posereg.fsutil import check_output, check_output_dir, write_json
@@ -94,7 +94,7 @@ def _reason_kind(reason: str) -> str:
     return reason.rsplit(": ", 1)[-1]
 
 
-@app.command("bop-export")
+@app.command("bop-export", cls=SettingsCommand)
 @with_settings(ExportSettings, "bop-export")
 def bop_export(settings: ExportSettings, config_file: Path | None = None) -> None:
     """Estimate every target of a BOP split and write a BOP19 results CSV (with per-image time)."""

@@ -16,7 +16,7 @@ from rich.table import Table
 
 from posereg import outputs
 from posereg.cli.app import app, check_seed, console, progress_bar
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.cli.synth import SynthSettings, generate, progress_callback
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
@@ -76,7 +76,7 @@ def default_root(dataset: str) -> Path:
     raise PoseregError(f"prepare {dataset}: no --root given and neither {tried} exists{hint}")
 
 
-@app.command()
+@app.command(cls=SettingsCommand)
 @with_settings(PrepareSettings, "prepare", shown=("root", "split", "out", "workers", "seed", "max_images"))
 def prepare(
     settings: PrepareSettings,

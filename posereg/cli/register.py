@@ -25,7 +25,7 @@ from posereg.bop import io
 from posereg.cli.app import app, check_seed, err_console
 from posereg.cli.frame_input import FrameSettings, check_options, read_frame, read_init, split_camera
 from posereg.cli.register_output import failure_line, frame_table, single_table, write_outputs
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output
 from posereg.methods.options import MethodSettings
@@ -137,7 +137,7 @@ class RegisterSettings(FrameSettings, MethodSettings):
     )
 
 
-@app.command()
+@app.command(cls=SettingsCommand)
 @with_settings(RegisterSettings, "register")
 def register(
     settings: RegisterSettings,

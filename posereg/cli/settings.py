@@ -2,8 +2,9 @@
 
 ``@with_settings(Cls, "name")`` gives the command one option per field (the everyday ones in ``--help``, the
 rest hidden but accepted, so old command lines keep working), plus ``--config FILE``, ``--set key=value`` and
-``--show-config``. The command receives ``settings: Cls``: defaults, then the config file, then the flags
-given, then ``--set``; a command that declares ``config_file`` also gets the ``--config`` path (an input).
+``--show-config`` (with :class:`SettingsCommand`, also without the command's arguments). The command receives
+``settings: Cls``: defaults, then the config file, then the flags given, then ``--set``; a command that
+declares ``config_file`` also gets the ``--config`` path (an input).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+import typer.core
 
 from posereg import settings as S
 from posereg.cli.app import console
@@ -39,6 +41,23 @@ def _option(f: S.Field, shown: bool | None = None) -> Any:
     return typer.Option(
         default, *flag_of(f), help=f.help, hidden=hidden, show_default=f.default not in (None, [])
     )
+
+
+class SettingsCommand(typer.core.TyperCommand):
+    """A command made by :func:`with_settings` (``@app.command(cls=SettingsCommand)``): ``--show-config``
+    needs none of its arguments, since it prints the settings and exits before they are read."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        if "--show-config" not in args:
+            return super().parse_args(ctx, args)
+        required = [p for p in self.params if isinstance(p, typer.core.TyperArgument) and p.required]
+        for p in required:
+            p.required = False
+        try:
+            return super().parse_args(ctx, args)
+        finally:
+            for p in required:
+                p.required = True
 
 
 def show(values: Any) -> None:

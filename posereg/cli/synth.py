@@ -17,7 +17,7 @@ from rich.table import Table
 
 from posereg import outputs
 from posereg.cli.app import app, check_seed, console, progress_bar
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output_dir
 from posereg.settings import setting
@@ -156,7 +156,7 @@ def generate(s: SynthSettings, config_file: Path | None = None) -> None:
     console.print(f"next: posereg prepare synth --root {s.out} --split train", highlight=False)
 
 
-@app.command()
+@app.command(cls=SettingsCommand)
 @with_settings(SynthSettings, "synth")
 def synth(settings: SynthSettings, config_file: Path | None = None) -> None:
     """Generate a synthetic BOP dataset: procedural (or given) objects, rendered depth, masks, RGB and GT."""

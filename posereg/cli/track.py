@@ -24,7 +24,7 @@ from posereg import outputs
 from posereg.cli.app import app, check_seed, console
 from posereg.cli.frame_input import FrameSettings, check_options, parse_camera, split_camera
 from posereg.cli.register_output import pose_record
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import PoseregError, input_error
 from posereg.fsutil import check_output, write_json
 from posereg.methods.options import MethodSettings
@@ -58,7 +58,7 @@ class TrackSettings(TrackConfig, FrameSettings, MethodSettings):
     )
 
 
-@app.command()
+@app.command(cls=SettingsCommand)
 @with_settings(
     TrackSettings,
     "track",

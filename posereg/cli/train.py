@@ -19,7 +19,7 @@ from rich.table import Table
 
 from posereg import outputs
 from posereg.cli.app import app, check_seed, console, progress_bar
-from posereg.cli.settings import with_settings
+from posereg.cli.settings import SettingsCommand, with_settings
 from posereg.errors import input_error
 from posereg.fsutil import write_json
 from posereg.settings import to_dict
@@ -130,7 +130,7 @@ def _check_data(check: Path, out: Path, n_target: int, seed: int) -> PairCache:
     return cache
 
 
-@app.command()
+@app.command(cls=SettingsCommand)
 @with_settings(TrainSettings, "train")
 def train(settings: TrainSettings, config_file: Path | None = None) -> None:
     """Train DCP-MN (or an ablation) with Adam; best.pt by held-out rotation accuracy."""
