@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from posereg import outputs
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.detections import rle_encode
+from posereg.bop.images import read_mask
+from posereg.fsutil import write_json
 
 
 def _det(scene_id: int, im_id: int, obj_id: int, score: float, seg: dict) -> dict:
@@ -52,7 +53,7 @@ def make(ds: BopDataset, split: str, miss: float, false: float, seed: int) -> tu
                 path = ds.mask_path(split, sid, im, gi)
                 if (im in infos and infos[im][gi].visib_fract <= 0) or not path.is_file():
                     continue  # nothing to see, or no mask to detect it by
-                seg = rle_encode(io.read_mask(path, (h, w)))
+                seg = rle_encode(read_mask(path, (h, w)))
                 if rng.random() >= miss:
                     dets.append(_det(sid, im, g.obj_id, float(rng.uniform(0.5, 1.0)), seg))
                 if rng.random() < false:
@@ -77,8 +78,8 @@ def main(argv: list[str] | None = None) -> None:
     )
     ds = BopDataset(a.root, a.dataset)
     targets, dets = make(ds, a.split or ds.preset.test_split, a.miss, a.false, a.seed)
-    io.write_json(a.targets_out, targets)
-    io.write_json(a.out, dets)
+    write_json(a.targets_out, targets)
+    write_json(a.out, dets)
     print(f"{len(targets)} images → {a.targets_out}; {len(dets)} detections → {a.out}")
 
 

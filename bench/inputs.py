@@ -15,7 +15,8 @@ from pathlib import Path
 
 from bench.modes import LMO, ROOT, YCBV, Mode, log
 from posereg.bop import BopDataset
-from posereg.bop.io import read_models_info, write_json
+from posereg.bop.io import read_models_info
+from posereg.fsutil import write_json
 
 # --- data ----------------------------------------------------------------------------------------
 

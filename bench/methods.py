@@ -11,7 +11,7 @@ import numpy as np
 from bench.inputs import TestSet
 from bench.modes import INLIER_MM, NO_NETWORK_ROW, log
 from posereg.bop import Estimate, read_results
-from posereg.bop.io import write_json
+from posereg.fsutil import write_json
 from posereg.metrics import Scores
 
 

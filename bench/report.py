@@ -21,8 +21,7 @@ from bench.methods import Row, fmt
 from bench.modes import INLIER_MM, NO_NETWORK_ROW, ROOT, Mode
 from bench.sections import run_sections, sections
 from bench.targets import targets_met
-from posereg.bop.io import write_json
-from posereg.fsutil import atomic_write
+from posereg.fsutil import atomic_write, write_json
 
 COLS = (
     ("rot_5", "R 5°"),

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from posereg.bop.dataset import BopDataset
-from posereg.bop.io import write_depth, write_mask
+from posereg.bop.images import write_depth, write_mask
 from posereg.bop.results import read_results
 from posereg.fsutil import atomic_write
 from posereg.geometry.render import DepthRenderer

@@ -18,6 +18,8 @@ from pathlib import Path
 import numpy as np
 
 from posereg.bop import io
+from posereg.bop.images import read_image, read_mask
+from posereg.bop.models import model_units_warning, read_model, resolve_mesh_units
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError, input_error
 from posereg.geometry.clouds import CloudParams, target_cloud
@@ -80,7 +82,7 @@ def masks_from_files(values: Sequence[str], shape: tuple[int, int]) -> list[Mask
     out = []
     for value in values:
         path, obj = split_id(value, "--mask")
-        mask = io.read_mask(path, shape)  # (H, W) bool
+        mask = read_mask(path, shape)  # (H, W) bool
         if not mask.any():
             raise input_error(path, "mask is empty")
         out.append(MaskSpec(str(path), mask, obj))
@@ -93,7 +95,7 @@ def masks_from_labels(
     """An instance-label image (8 or 16 bit, one channel, 0 = background) → one MaskSpec per non-zero value,
     ascending. Its object: ``label_map``'s entry ({"label": obj_id} JSON; a value it lacks is refused), else
     the value itself when ``labels_are_ids`` (a models folder with no map), else unknown."""
-    img = io.read_image(path)
+    img = read_image(path)
     if img.ndim != 2 or img.dtype.kind != "u":
         raise input_error(
             path, f"a label image must be one channel of 8 or 16 bits, got {img.dtype} {img.shape}"
@@ -227,13 +229,13 @@ def load_model(
 ) -> LoadedModel:
     """Read a mesh as ``register`` does (obj_id 0, its own diameter) and resolve its units: auto reads the
     models_info.json beside it, else its size, else the unit some instance's masked depth fits."""
-    obj = io.read_model(path, 0)
-    metres = io.model_units_warning(obj) if mesh_units == "mm" else None
+    obj = read_model(path, 0)
+    metres = model_units_warning(obj) if mesh_units == "mm" else None
 
     def fits(diameter_mm: float) -> bool:
         return any(implausible(depth_mm, m, K, diameter_mm) is None for m in masks)
 
-    obj, used, how = io.resolve_mesh_units(obj, mesh_units, fits)
+    obj, used, how = resolve_mesh_units(obj, mesh_units, fits)
     return LoadedModel(obj, used, how, metres)
 
 

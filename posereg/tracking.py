@@ -234,6 +234,7 @@ def _bop_frame(dataset, split, scene_id, im, obj_id, cams, gts, detections, colo
     """One image of :func:`bop_frames`."""
     from posereg.bop import io
     from posereg.bop.detections import detection_mask
+    from posereg.bop.images import read_colour, read_mask
 
     if im not in cams:
         raise PoseregError(f"scene {scene_id}: image {im} missing from scene_camera.json")
@@ -243,7 +244,7 @@ def _bop_frame(dataset, split, scene_id, im, obj_id, cams, gts, detections, colo
     score = None
     if detections is None:
         gi = next(i for i, g in enumerate(gts[im]) if g.obj_id == obj_id)
-        mask = io.read_mask(dataset.mask_path(split, scene_id, im, gi), depth.shape)
+        mask = read_mask(dataset.mask_path(split, scene_id, im, gi), depth.shape)
     else:
         found = detections.of(scene_id, im, obj_id)
         if not found:
@@ -251,7 +252,7 @@ def _bop_frame(dataset, split, scene_id, im, obj_id, cams, gts, detections, colo
         k, det = found[0]
         mask, score = detection_mask(det, depth.shape, f"{detections.path}: detection {k}"), det.score
     rgb_path = dataset.colour_path(split, scene_id, im) if colour else None
-    rgb = None if rgb_path is None else io.read_colour(rgb_path, depth.shape)
+    rgb = None if rgb_path is None else read_colour(rgb_path, depth.shape)
     return Frame(im, f"{im:06d}", depth, mask, cam.K, rgb, score)
 
 
@@ -298,13 +299,13 @@ def folder_frames(folder: Path) -> list[FrameFiles]:
 def read_folder_frame(
     files: FrameFiles, K: np.ndarray, depth_scale: float, depth_units: str | None, obj_id: int | None
 ) -> Frame:
-    """A folder frame's arrays: depth in mm (:func:`posereg.bop.io.read_depth_file`), the mask PNG or the
+    """A folder frame's arrays: depth in mm (:func:`posereg.bop.images.read_depth_file`), the mask PNG or the
     detections file's best-scored detection (of ``obj_id`` when given), the colour image if any."""
-    from posereg.bop import io
     from posereg.bop.detections import detection_mask, read_detections
+    from posereg.bop.images import read_colour, read_depth_file, read_mask
     from posereg.errors import input_error
 
-    depth, _, _ = io.read_depth_file(files.depth, depth_scale, depth_units)
+    depth, _, _ = read_depth_file(files.depth, depth_scale, depth_units)
     score = None
     if files.mask.suffix == ".json":
         dets = [d for d in read_detections(files.mask) if obj_id is None or d.obj_id == obj_id]
@@ -313,8 +314,8 @@ def read_folder_frame(
         best = max(dets, key=lambda d: d.score)
         mask, score = detection_mask(best, depth.shape, f"{files.mask}: best detection"), best.score
     else:
-        mask = io.read_mask(files.mask, depth.shape)
-    rgb = io.read_colour(files.rgb, depth.shape) if files.rgb is not None else None
+        mask = read_mask(files.mask, depth.shape)
+    rgb = read_colour(files.rgb, depth.shape) if files.rgb is not None else None
     return Frame(files.im_id, files.stem, depth, mask, K, rgb, score)
 
 

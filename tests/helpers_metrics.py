@@ -11,8 +11,10 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import write_depth
+from posereg.bop.models import write_model_ply
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 
 K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1.0]])
@@ -21,10 +23,8 @@ POSITIONS = ([-80.0, 0, 600.0], [80.0, 0, 600.0], [0.0, 150, 700.0])
 
 def synthetic_dataset(root: Path, n_images: int = 2, depth: bool = False) -> BopDataset:
     box = trimesh.creation.box(extents=(60, 40, 20))
-    io.write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
-    io.write_json(
-        root / "models" / "models_info.json", {"1": {"diameter": float(np.linalg.norm(box.extents))}}
-    )
+    write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
+    write_json(root / "models" / "models_info.json", {"1": {"diameter": float(np.linalg.norm(box.extents))}})
     scene = root / "test" / "000000"
     gt, cam, info = {}, {}, {}
     for im in range(n_images):
@@ -40,11 +40,11 @@ def synthetic_dataset(root: Path, n_images: int = 2, depth: bool = False) -> Bop
             d, _ = DepthRenderer(K, 640, 480).render(
                 [(box.vertices, box.faces)] * 3, [(np.eye(3), t) for t in ts]
             )
-            io.write_depth(scene / "depth" / f"{im:06d}.png", d)
-    io.write_json(scene / "scene_gt.json", gt)
-    io.write_json(scene / "scene_camera.json", cam)
-    io.write_json(scene / "scene_gt_info.json", info)
-    io.write_json(
+            write_depth(scene / "depth" / f"{im:06d}.png", d)
+    write_json(scene / "scene_gt.json", gt)
+    write_json(scene / "scene_camera.json", cam)
+    write_json(scene / "scene_gt_info.json", info)
+    write_json(
         root / "test_targets_bop19.json",
         [{"scene_id": 0, "im_id": im, "obj_id": 1, "inst_count": 2} for im in range(n_images)],
     )

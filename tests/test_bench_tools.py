@@ -67,8 +67,8 @@ def test_twin_of_a_rendered_split_is_the_split_and_noise_stays_on_the_objects(tm
     from tiny_bop import _pose, _write_scene, write_models
 
     from bench.twin import write_twin
-    from posereg.bop import io
     from posereg.bop.dataset import BopDataset
+    from posereg.bop.images import read_depth, read_mask, write_depth
 
     root = tmp_path / "ds"
     write_models(root)
@@ -76,24 +76,24 @@ def test_twin_of_a_rendered_split_is_the_split_and_noise_stays_on_the_objects(tm
     objs = [(1, _pose(450, x=-70)), (2, _pose(500, x=60, angles=(1.0, 0.5, -0.6)))]
     _write_scene(scene, {0: objs}, depth_scale=0.1)
     depth_png = scene / "depth" / "000000.png"
-    real = io.read_depth(depth_png, 0.1)
+    real = read_depth(depth_png, 0.1)
     wall = real == 0
-    io.write_depth(depth_png, np.where(wall, 1200.0, real), 0.1)  # a wall behind the objects
-    real = io.read_depth(depth_png, 0.1)
+    write_depth(depth_png, np.where(wall, 1200.0, real), 0.1)  # a wall behind the objects
+    real = read_depth(depth_png, 0.1)
     ds = BopDataset(root, "synth")
 
     clean = write_twin(ds, "test", tmp_path / "clean" / "ds", "clean")
-    twin = io.read_depth(clean / "test" / "000000" / "depth" / "000000.png", 0.1)
+    twin = read_depth(clean / "test" / "000000" / "depth" / "000000.png", 0.1)
     np.testing.assert_allclose(twin, real, atol=0.051)  # 0.1 mm units: rounding only
     for k in range(2):
         name = f"000000_{k:06d}.png"
-        got = io.read_mask(clean / "test" / "000000" / "mask_visib" / name)
-        assert (got == io.read_mask(scene / "mask_visib" / name)).all()
+        got = read_mask(clean / "test" / "000000" / "mask_visib" / name)
+        assert (got == read_mask(scene / "mask_visib" / name)).all()
     assert BopDataset(clean, "synth").scene_gt("test", 0)[0][1].obj_id == 2  # GT linked, not copied
     assert (clean / "models").is_symlink()
 
     noisy = [write_twin(ds, "test", tmp_path / d / "ds", "noisy") for d in ("n1", "n2")]
-    a, b = (io.read_depth(n / "test" / "000000" / "depth" / "000000.png", 0.1) for n in noisy)
+    a, b = (read_depth(n / "test" / "000000" / "depth" / "000000.png", 0.1) for n in noisy)
     assert (a == b).all()  # deterministic
     assert (a[wall] == 1200.0).all()  # the background is the image's own
     obj = ~wall

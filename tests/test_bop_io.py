@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 import trimesh
 
-from posereg.bop import PRESETS, BopDataset, io
+from posereg.bop import PRESETS, BopDataset, images, io, models
 from posereg.errors import PoseregError
+from posereg.fsutil import write_json
 
 LMO = Path(__file__).resolve().parents[2] / "shared" / "data" / "lmo-real" / "lmo"
 YCBV = Path(__file__).resolve().parents[2] / "shared" / "data" / "ycbv-real" / "ycbv"
@@ -161,49 +162,49 @@ def test_depth_round_trip_with_scale(tmp_path):
     depth = np.round(rng.uniform(400, 1500, (48, 64)), 1).astype(np.float32)  # mm, 0.1 mm steps
     depth[0, :5] = 0  # missing measurements stay 0
     p = tmp_path / "depth" / "000000.png"
-    io.write_depth(p, depth, depth_scale=0.1)
+    images.write_depth(p, depth, depth_scale=0.1)
     raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw[3, 7] == round(depth[3, 7] * 10)
-    back = io.read_depth(p, depth_scale=0.1)
+    back = images.read_depth(p, depth_scale=0.1)
     assert back.dtype == np.float32 and back.shape == (48, 64)
     np.testing.assert_allclose(back, depth, atol=1e-3)
     assert np.all(back[0, :5] == 0)
 
 
 def test_depth_bad_inputs(tmp_path):
-    _raises_naming(tmp_path / "no.png", io.read_depth, tmp_path / "no.png", match="not found")
+    _raises_naming(tmp_path / "no.png", images.read_depth, tmp_path / "no.png", match="not found")
     p8 = tmp_path / "d8.png"
     cv2.imwrite(str(p8), np.full((4, 4), 100, np.uint8))
-    _raises_naming(p8, io.read_depth, p8, match="16-bit")
+    _raises_naming(p8, images.read_depth, p8, match="16-bit")
     p0 = tmp_path / "d0.png"
     cv2.imwrite(str(p0), np.zeros((4, 4), np.uint16))
-    _raises_naming(p0, io.read_depth, p0, match="all zero")
+    _raises_naming(p0, images.read_depth, p0, match="all zero")
     prgb = tmp_path / "drgb.png"
     cv2.imwrite(str(prgb), np.full((4, 4, 3), 100, np.uint16))
-    _raises_naming(prgb, io.read_depth, prgb, match="single-channel")
+    _raises_naming(prgb, images.read_depth, prgb, match="single-channel")
     junk = _write(tmp_path / "junk.png", "not a png")
-    _raises_naming(junk, io.read_depth, junk, match="unreadable")
+    _raises_naming(junk, images.read_depth, junk, match="unreadable")
 
 
 def test_mask_round_trip_and_size_check(tmp_path):
     m = np.zeros((48, 64), bool)
     m[10:20, 5:30] = True
     p = tmp_path / "mask" / "000000_000000.png"
-    io.write_mask(p, m)
-    np.testing.assert_array_equal(io.read_mask(p, shape=(48, 64)), m)
-    _raises_naming(p, io.read_mask, p, (480, 640), match="mask is 64x48, depth is 640x480")
+    images.write_mask(p, m)
+    np.testing.assert_array_equal(images.read_mask(p, shape=(48, 64)), m)
+    _raises_naming(p, images.read_mask, p, (480, 640), match="mask is 64x48, depth is 640x480")
     rgba = np.zeros((48, 64, 4), np.uint8)
     rgba[..., 3] = 255  # opaque everywhere: alpha must not count as mask
     rgba[m, 1] = 200
     cv2.imwrite(str(tmp_path / "rgba.png"), rgba)
-    np.testing.assert_array_equal(io.read_mask(tmp_path / "rgba.png"), m)
+    np.testing.assert_array_equal(images.read_mask(tmp_path / "rgba.png"), m)
 
 
 def test_read_image_returns_rgb(tmp_path):
     bgr = np.zeros((2, 2, 3), np.uint8)
     bgr[..., 0] = 255  # blue in OpenCV order
     cv2.imwrite(str(tmp_path / "x.png"), bgr)
-    assert io.read_image(tmp_path / "x.png")[0, 0].tolist() == [0, 0, 255]
+    assert images.read_image(tmp_path / "x.png")[0, 0].tolist() == [0, 0, 255]
 
 
 # --- models -------------------------------------------------------------------------------------
@@ -212,23 +213,23 @@ def test_read_image_returns_rgb(tmp_path):
 def test_model_ply_round_trip_in_mm(tmp_path):
     box = trimesh.creation.box((100.0, 60.0, 20.0))
     p = tmp_path / "models" / "obj_000001.ply"
-    io.write_model_ply(p, box.vertices, box.faces)
-    m = io.read_model(p, 1, {"diameter": 118.3, "symmetries_discrete": [], "symmetries_continuous": []})
+    models.write_model_ply(p, box.vertices, box.faces)
+    m = models.read_model(p, 1, {"diameter": 118.3, "symmetries_discrete": [], "symmetries_continuous": []})
     assert (m.obj_id, m.diameter, m.path) == (1, 118.3, p)
     np.testing.assert_allclose(m.vertices, box.vertices, atol=1e-5)
     np.testing.assert_array_equal(m.faces, box.faces)
     assert m.size == pytest.approx(50.0)  # max |vertex|: the outlier cut of docs/DESIGN.md §2
-    auto = io.read_model(p, 1)  # without models_info: diameter from the vertices
+    auto = models.read_model(p, 1)  # without models_info: diameter from the vertices
     assert auto.diameter == pytest.approx(np.linalg.norm([100, 60, 20]), rel=1e-6)
 
 
 def test_non_mesh_ply_is_refused(tmp_path):
     p = tmp_path / "points.ply"
     p.write_bytes(trimesh.PointCloud(np.random.default_rng(0).random((30, 3))).export(file_type="ply"))
-    _raises_naming(p, io.read_model, p, 1, match="not a triangle mesh")
+    _raises_naming(p, models.read_model, p, 1, match="not a triangle mesh")
     junk = _write(tmp_path / "junk.ply", "hello")
-    _raises_naming(junk, io.read_model, junk, 1, match="cannot read mesh")
-    _raises_naming(tmp_path / "none.ply", io.read_model, tmp_path / "none.ply", 1, match="not found")
+    _raises_naming(junk, models.read_model, junk, 1, match="cannot read mesh")
+    _raises_naming(tmp_path / "none.ply", models.read_model, tmp_path / "none.ply", 1, match="not found")
 
 
 # --- dataset layout -----------------------------------------------------------------------------
@@ -237,17 +238,15 @@ def test_non_mesh_ply_is_refused(tmp_path):
 def _tiny_root(tmp_path: Path) -> Path:
     root = tmp_path / "lmo"
     box = trimesh.creation.box((40.0, 30.0, 20.0))
-    io.write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
-    io.write_json(root / "models" / "models_info.json", {"1": {"diameter": 53.85}})
+    models.write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
+    write_json(root / "models" / "models_info.json", {"1": {"diameter": 53.85}})
     scene = root / "test" / "000002"
-    io.write_json(
+    write_json(
         scene / "scene_camera.json", {"3": {"cam_K": [500, 0, 32, 0, 500, 24, 0, 0, 1], "depth_scale": 1}}
     )
     pose = {"obj_id": 1, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 500]}
-    io.write_json(scene / "scene_gt.json", {"3": [pose, {**pose, "obj_id": 7}]})
-    io.write_json(
-        root / "test_targets_bop19.json", [{"scene_id": 2, "im_id": 3, "obj_id": 1, "inst_count": 1}]
-    )
+    write_json(scene / "scene_gt.json", {"3": [pose, {**pose, "obj_id": 7}]})
+    write_json(root / "test_targets_bop19.json", [{"scene_id": 2, "im_id": 3, "obj_id": 1, "inst_count": 1}])
     return root
 
 
@@ -293,7 +292,7 @@ def test_real_lmo_files_read():
     assert max(abs(d - 1) for d in det) < 5e-3
     info = ds.scene_gt_info("test", 2)[3]
     assert info[0].visib_fract == pytest.approx(0.19964507542147295)
-    mask = io.read_mask(ds.mask_path("test", 2, 3, 0), shape=depth.shape)
+    mask = images.read_mask(ds.mask_path("test", 2, 3, 0), shape=depth.shape)
     assert mask.sum() == info[0].px_count_visib
     model = ds.model(1)
     assert len(model.faces) > 100 and model.diameter == pytest.approx(ds.models_info[1]["diameter"])

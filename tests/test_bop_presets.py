@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from helpers_metrics import synthetic_dataset
 
-from posereg.bop import io
 from posereg.bop.dataset import PRESETS, BopDataset, DatasetPreset, get_preset
+from posereg.bop.images import read_mask
 from posereg.bop.types import Estimate, ImageTarget, Target
 from posereg.cli import main
 from posereg.errors import PoseregError
@@ -128,8 +128,8 @@ def test_the_per_sensor_dataset_reads_back_as_the_classic_one(layouts):
         np.testing.assert_array_equal(ds.depth("test", 0, im_id, cam), classic.depth("test", 0, im_id, cam))
         for g in range(len(ds.scene_gt("test", 0)[im_id])):
             for visib in (True, False):
-                a = io.read_mask(ds.mask_path("test", 0, im_id, g, visib))
-                np.testing.assert_array_equal(a, io.read_mask(classic.mask_path("test", 0, im_id, g, visib)))
+                a = read_mask(ds.mask_path("test", 0, im_id, g, visib))
+                np.testing.assert_array_equal(a, read_mask(classic.mask_path("test", 0, im_id, g, visib)))
                 n_masks += 1
     assert n_masks >= 4
     assert ds.targets("test") == classic.targets("test")

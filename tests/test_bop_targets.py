@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from posereg.bop import BopDataset, ImageTarget, io
+from posereg.bop import BopDataset, ImageTarget, images, io, models
 from posereg.bop.targets import file_task, read_task_targets, targets_task
 from posereg.errors import PoseregError
+from posereg.fsutil import write_json
 
 BOP19 = [
     {"scene_id": 2, "im_id": 3, "obj_id": 1, "inst_count": 2},
@@ -76,20 +77,20 @@ def _sensor_root(tmp_path: Path, sensor: str, depth: np.ndarray, ext: str) -> Pa
     numbers (so reading the wrong ones shows)."""
     root = tmp_path / "ipd"
     box = trimesh.creation.box((40.0, 30.0, 20.0))
-    io.write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
-    io.write_json(root / "models" / "models_info.json", {"1": {"diameter": 53.85}})
+    models.write_model_ply(root / "models" / "obj_000001.ply", box.vertices, box.faces)
+    write_json(root / "models" / "models_info.json", {"1": {"diameter": 53.85}})
     scene = root / "test" / "000000"
     cam = {"cam_K": [1000, 0, 32, 0, 1000, 24, 0, 0, 1], "depth_scale": 0.5}
-    io.write_json(scene / f"scene_camera_{sensor}.json", {"0": cam})
-    io.write_json(scene / "scene_camera.json", {"7": {**cam, "depth_scale": 1.0}})
+    write_json(scene / f"scene_camera_{sensor}.json", {"0": cam})
+    write_json(scene / "scene_camera.json", {"7": {**cam, "depth_scale": 1.0}})
     pose = {"obj_id": 1, "cam_R_m2c": np.eye(3).ravel().tolist(), "cam_t_m2c": [0, 0, 600]}
-    io.write_json(scene / f"scene_gt_{sensor}.json", {"0": [pose]})
-    io.write_json(scene / "scene_gt.json", {"7": [pose, pose]})
+    write_json(scene / f"scene_gt_{sensor}.json", {"0": [pose]})
+    write_json(scene / "scene_gt.json", {"7": [pose, pose]})
     info = {"px_count_valid": 9, "px_count_visib": 9, "visib_fract": 0.75}
-    io.write_json(scene / f"scene_gt_info_{sensor}.json", {"0": [info]})
+    write_json(scene / f"scene_gt_info_{sensor}.json", {"0": [info]})
     (scene / f"depth_{sensor}").mkdir()
     assert cv2.imwrite(str(scene / f"depth_{sensor}" / f"000000{ext}"), depth)
-    io.write_json(root / "test_targets_bop24.json", [{"scene_id": 0, "im_id": 0}])
+    write_json(root / "test_targets_bop24.json", [{"scene_id": 0, "im_id": 0}])
     return root
 
 
@@ -138,8 +139,8 @@ def test_depth_refuses_other_types(tmp_path):
     p8 = tmp_path / "d8.tif"
     cv2.imwrite(str(p8), np.full((4, 4), 7, np.uint8))
     with pytest.raises(PoseregError, match="16-bit PNG or TIFF, or a float TIFF, got uint8"):
-        io.read_depth(p8)
+        images.read_depth(p8)
     neg = tmp_path / "neg.tif"
     cv2.imwrite(str(neg), np.full((4, 4), -1.0, np.float32))
     with pytest.raises(PoseregError, match="negative"):
-        io.read_depth(neg)
+        images.read_depth(neg)

@@ -21,10 +21,12 @@ from helpers_pairs import make_cache
 from test_cli_register import R_GT, T_GT, K, drill_view
 from test_pipeline import write_tiny_bop
 
-from posereg.bop import io
+from posereg.bop.images import write_depth, write_mask
+from posereg.bop.models import read_model, write_model_ply
 from posereg.bop.results import HEADER
 from posereg.cli import main
 from posereg.data.cache import save_cache
+from posereg.fsutil import write_json
 
 
 @pytest.fixture(scope="module")
@@ -32,11 +34,11 @@ def ctx(tmp_path_factory) -> dict[str, Path]:
     """Files shared by every case: a register frame, a tiny BOP root, a training cache."""
     d = tmp_path_factory.mktemp("bad")
     V, F, depth, label = drill_view()
-    io.write_depth(d / "depth.png", depth, 0.1)
-    io.write_mask(d / "mask.png", label == 0)
-    io.write_model_ply(d / "model.ply", V, F)
-    io.write_json(d / "cam.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
-    io.write_json(d / "cam_noscale.json", {"0": {"cam_K": K.ravel().tolist()}})
+    write_depth(d / "depth.png", depth, 0.1)
+    write_mask(d / "mask.png", label == 0)
+    write_model_ply(d / "model.ply", V, F)
+    write_json(d / "cam.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
+    write_json(d / "cam_noscale.json", {"0": {"cam_K": K.ravel().tolist()}})
     (d / "file").write_text("a regular file\n")
     cache = make_cache(n_samples=10, n_target=96)
     save_cache(d / "cache", cache)
@@ -44,8 +46,8 @@ def ctx(tmp_path_factory) -> dict[str, Path]:
     save_cache(d / "nan_cache", cache)
     F_bad = F.copy()
     F_bad[5, 1] = len(V) + 2  # face 5 names a vertex past the end
-    io.write_model_ply(d / "bad_faces" / "obj_000001.ply", V, F_bad)
-    io.write_model_ply(d / "zero_size" / "obj_000001.ply", np.zeros_like(V), F)  # every vertex at 0
+    write_model_ply(d / "bad_faces" / "obj_000001.ply", V, F_bad)
+    write_model_ply(d / "zero_size" / "obj_000001.ply", np.zeros_like(V), F)  # every vertex at 0
     return {
         "dir": d,
         "depth": d / "depth.png",
@@ -117,8 +119,8 @@ def _units_root(c: dict, tmp: Path) -> Path:
     """The tiny root with obj 1's PLY in metres (models_info.json still in mm)."""
     root = tmp / "tiny"
     shutil.copytree(c["root"], root)
-    m = io.read_model(root / "models" / "obj_000001.ply", 1)
-    io.write_model_ply(root / "models" / "obj_000001.ply", m.vertices / 1000.0, m.faces)
+    m = read_model(root / "models" / "obj_000001.ply", 1)
+    write_model_ply(root / "models" / "obj_000001.ply", m.vertices / 1000.0, m.faces)
     return root
 
 
@@ -137,7 +139,7 @@ def _renamed_root(c: dict, tmp: Path, name: str) -> Path:
 def _other_run(c: dict, tmp: Path) -> Path:
     """A CSV with its record saying another method made it."""
     out = _csv(tmp / "r.csv")
-    io.write_json(tmp / "r.csv.json", {"run": {"method": "ppf"}, "done": [[0, 0, 1]]})
+    write_json(tmp / "r.csv.json", {"run": {"method": "ppf"}, "done": [[0, 0, 1]]})
     return out
 
 

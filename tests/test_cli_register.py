@@ -8,8 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posereg.bop import io
+from posereg.bop.images import read_depth, read_image, read_mask, write_depth, write_mask
+from posereg.bop.models import read_model, write_model_ply
 from posereg.cli import main
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, euler_zyx, rotation_error_deg
 from posereg.synth.objects import make_object
@@ -40,10 +42,10 @@ def frame(tmp_path_factory) -> dict[str, Path]:
         "camera": d / "scene_camera.json",
         "rgb": d / "rgb.png",
     }
-    io.write_depth(files["depth"], depth, 0.1)
-    io.write_mask(files["mask"], label == 0)
-    io.write_model_ply(files["model"], V, F)
-    io.write_json(files["camera"], {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
+    write_depth(files["depth"], depth, 0.1)
+    write_mask(files["mask"], label == 0)
+    write_model_ply(files["model"], V, F)
+    write_json(files["camera"], {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
     from posereg.viz import write_png
 
     write_png(files["rgb"], np.full((H, W, 3), 90, np.uint8))
@@ -77,9 +79,9 @@ def test_ransac_icp_from_no_init_recovers_the_pose(frame, tmp_path, capsys):
     assert rotation_error_deg(R, R_GT) < 2.0 and np.linalg.norm(t - T_GT) < 5.0
     assert np.allclose(np.array(pose["cam_R_m2c"]).reshape(3, 3), R) and pose["n_matches"] > 0
     assert {"cloud", "features", "register", "icp", "other"} == set(pose["timings_s"])  # other: call's rest
-    img = io.read_image(overlay)
+    img = read_image(overlay)
     assert img.shape == (H, W, 3)
-    mask = io.read_mask(frame["mask"])
+    mask = read_mask(frame["mask"])
     g = img.astype(int)
     green = (g[..., 1] - g[..., 0] > 40) & (g[..., 1] - g[..., 2] > 40)  # tint + outline over the grey
     assert green[mask].mean() > 0.5 and green[~mask].mean() < 0.01  # drawn where the object is
@@ -88,7 +90,7 @@ def test_ransac_icp_from_no_init_recovers_the_pose(frame, tmp_path, capsys):
 def test_icp_from_a_near_init_recovers_the_pose(frame, tmp_path, capsys):
     init = tmp_path / "init.json"
     R0 = axis_angle([1.0, 1.0, 0.3], np.radians(10.0)) @ R_GT
-    io.write_json(init, {"R": R0.tolist(), "t": (T_GT + [8.0, -6.0, 5.0]).tolist()})
+    write_json(init, {"R": R0.tolist(), "t": (T_GT + [8.0, -6.0, 5.0]).tolist()})
     out = tmp_path / "pose.json"
     rc = run(
         [
@@ -108,7 +110,7 @@ def test_icp_from_a_near_init_recovers_the_pose(frame, tmp_path, capsys):
 
 def test_overlay_on_coloured_depth_without_rgb(frame, tmp_path):
     init = tmp_path / "init.json"
-    io.write_json(init, {"cam_R_m2c": R_GT.ravel().tolist(), "cam_t_m2c": T_GT.tolist()})
+    write_json(init, {"cam_R_m2c": R_GT.ravel().tolist(), "cam_t_m2c": T_GT.tolist()})
     overlay = tmp_path / "o.png"
     assert (
         run(
@@ -126,13 +128,13 @@ def test_overlay_on_coloured_depth_without_rgb(frame, tmp_path):
         )
         == 0
     )
-    img = io.read_image(overlay)
+    img = read_image(overlay)
     assert img.shape == (H, W, 3) and img.std() > 10  # depth colours, not a blank image
 
 
 def _bad_depth_8bit(d: Path, f: dict) -> list:
     p = d / "depth8.png"
-    io.write_mask(p, io.read_mask(f["mask"]))  # an 8-bit image
+    write_mask(p, read_mask(f["mask"]))  # an 8-bit image
     return ["register", p, f["mask"], f["model"], "--K", KARG], p
 
 
@@ -149,13 +151,13 @@ def _bad_unreadable(d: Path, f: dict) -> list:
 
 def _bad_mask_size(d: Path, f: dict) -> list:
     p = d / "small_mask.png"
-    io.write_mask(p, np.ones((240, 320), bool))
+    write_mask(p, np.ones((240, 320), bool))
     return ["register", f["depth"], p, f["model"], "--K", KARG], p
 
 
 def _bad_mask_empty(d: Path, f: dict) -> list:
     p = d / "empty_mask.png"
-    io.write_mask(p, np.zeros((H, W), bool))
+    write_mask(p, np.zeros((H, W), bool))
     return ["register", f["depth"], p, f["model"], "--K", KARG], p
 
 
@@ -163,9 +165,9 @@ def _bad_mask_few_pixels(d: Path, f: dict) -> list:
     p = d / "few_mask.png"
     m = np.zeros((H, W), bool)
     m[0, :5] = True  # image corner: no depth there
-    v, u = np.nonzero(io.read_mask(f["mask"]))
+    v, u = np.nonzero(read_mask(f["mask"]))
     m[v[:3], u[:3]] = True  # three pixels on the object
-    io.write_mask(p, m)
+    write_mask(p, m)
     return ["register", f["depth"], p, f["model"], "--K", KARG, "--method", "icp"], p
 
 
@@ -227,7 +229,7 @@ def test_bad_input_is_one_line_naming_the_file_and_exit_2(case, frame, tmp_path,
 def test_camera_file_with_several_images_needs_an_id(frame, tmp_path, capsys):
     cam = tmp_path / "cams.json"
     entry = {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}
-    io.write_json(cam, {"0": entry, "5": entry})
+    write_json(cam, {"0": entry, "5": entry})
     assert run([*base_args(frame), "--camera", cam, "--method", "icp"]) == 2
     assert f"{cam}:IM_ID" in capsys.readouterr().err
     assert run([*base_args(frame), "--camera", f"{cam}:7", "--method", "icp"]) == 2
@@ -280,14 +282,14 @@ def test_learned_method_runs_from_a_checkpoint(frame, tmp_path, capsys):
 def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
     from posereg.bop.detections import rle_encode
 
-    mask = io.read_mask(frame["mask"])
+    mask = read_mask(frame["mask"])
     init = tmp_path / "init.json"
     R0, t0 = axis_angle(np.array([1.0, -0.5, 0.3]), np.radians(6.0)) @ R_GT, T_GT + np.array([6.0, -4.0, 8.0])
-    io.write_json(init, {"R": R0.tolist(), "t": t0.tolist()})  # off the GT: ICP has to find it
+    write_json(init, {"R": R0.tolist(), "t": t0.tolist()})  # off the GT: ICP has to find it
     empty = np.zeros_like(mask)
     dets = tmp_path / "dets.json"
     entry = {"scene_id": 0, "image_id": 0, "category_id": 1, "bbox": [0, 0, 1, 1], "time": 0.1}
-    io.write_json(
+    write_json(
         dets,
         [
             {**entry, "score": 0.5, "segmentation": rle_encode(empty)},
@@ -316,7 +318,7 @@ def test_a_detections_json_stands_for_the_mask(frame, tmp_path, capsys):
         err = capsys.readouterr().err
         assert problem in err and str(dets) in err and len(err.strip().splitlines()) == 1
     other = tmp_path / "other.json"  # a detection of object 2, and one of image 7
-    io.write_json(
+    write_json(
         other,
         [
             {**entry, "category_id": 2, "score": 0.8, "segmentation": rle_encode(mask)},
@@ -341,10 +343,10 @@ def test_save_ply_writes_the_masked_cloud_and_the_posed_model_and_the_json_has_a
     assert run([*args, "--save-ply", plys]) == 0
     pose = json.loads(out.read_text())
     R, t = np.array(pose["R"]), np.array(pose["t"])
-    depth = io.read_depth(frame["depth"], 0.1)
+    depth = read_depth(frame["depth"], 0.1)
     target = trimesh.load(plys / "target.ply")
-    np.testing.assert_allclose(target.vertices, backproject(depth, io.read_mask(frame["mask"]), K), atol=1e-4)
-    model = io.read_model(frame["model"], 1)
+    np.testing.assert_allclose(target.vertices, backproject(depth, read_mask(frame["mask"]), K), atol=1e-4)
+    model = read_model(frame["model"], 1)
     posed = trimesh.load(plys / "model.ply", process=False)
     np.testing.assert_allclose(posed.vertices, model.vertices @ R.T + t, atol=1e-3)  # float32 PLY
     w, x, y, z = pose["q_wxyz"]

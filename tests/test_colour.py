@@ -10,7 +10,10 @@ import trimesh
 
 from posereg._open3d import o3d
 from posereg.bop import io
+from posereg.bop.images import write_depth, write_mask
+from posereg.bop.models import read_model, write_model_ply
 from posereg.bop.types import ObjectModel
+from posereg.fsutil import write_json
 from posereg.geometry.colour import SurfaceColour, colour_correlation, colours_at, from_trimesh
 from posereg.geometry.transforms import axis_angle, rotation_error_deg
 from posereg.methods.base import View
@@ -98,7 +101,7 @@ def test_vertex_coloured_ply_round_trip(tmp_path):
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=np.c_[rgb, np.full(len(V), 255)])
     path = tmp_path / "obj_000001.ply"
     path.write_bytes(mesh.export(file_type="ply"))
-    model = io.read_model(path, 1)
+    model = read_model(path, 1)
     assert model.colour is not None
     pts = np.array([[60.0, 0.0, 0.0], [-60.0, 0.0, 0.0]])  # the +x and −x faces' centres
     col = colours_at(model.vertices, model.faces, model.colour, pts)
@@ -118,7 +121,7 @@ def test_textured_obj_with_mtl(tmp_path):
     tex[:, 4:] = [0, 0, 255]
     mesh.visual = trimesh.visual.TextureVisuals(uv=uv, image=Image.fromarray(tex))
     mesh.export(tmp_path / "cube.obj")
-    model = io.read_model(tmp_path / "cube.obj", 1)
+    model = read_model(tmp_path / "cube.obj", 1)
     assert model.colour is not None and model.colour.image is not None
     col = colours_at(
         model.vertices, model.faces, model.colour, np.array([[-50.0, 0.0, 0.0], [50.0, 0.0, 0.0]])
@@ -148,21 +151,21 @@ def _bop_textured_ply(folder, with_texture: bool = True):
 
 
 def test_textured_ply_as_bop_writes_it(tmp_path):
-    model = io.read_model(_bop_textured_ply(tmp_path), 1)
+    model = read_model(_bop_textured_ply(tmp_path), 1)
     assert model.colour is not None and model.colour.image is not None
     col = colours_at(model.vertices, model.faces, model.colour, np.array([[-50.0, 0, 0], [50.0, 0, 0]]))
     np.testing.assert_allclose(col, [[1, 0, 0], [0, 0, 1]], atol=1e-6)
 
 
 def test_missing_texture_is_no_colour_not_a_crash(tmp_path):
-    model = io.read_model(_bop_textured_ply(tmp_path, with_texture=False), 1)
+    model = read_model(_bop_textured_ply(tmp_path, with_texture=False), 1)
     assert model.colour is None and len(model.faces) == 12
 
 
 def test_uncoloured_mesh_has_no_colour(tmp_path):
     path = tmp_path / "obj_000001.ply"
-    io.write_model_ply(path, np.asarray(_box().vertices), np.asarray(_box().faces))
-    assert io.read_model(path, 1).colour is None
+    write_model_ply(path, np.asarray(_box().vertices), np.asarray(_box().faces))
+    assert read_model(path, 1).colour is None
     assert from_trimesh(trimesh.creation.box()) is None
 
 
@@ -248,13 +251,13 @@ def flipped_frame(tmp_path_factory) -> dict:
     files = {k: d / n for k, n in [("depth", "depth.png"), ("mask", "mask.png"), ("rgb", "rgb.png")]}
     files["model"] = d / "obj_000001.ply"
     files["init"] = d / "init.json"
-    io.write_depth(files["depth"], depth, 1.0)
-    io.write_mask(files["mask"], mask)
+    write_depth(files["depth"], depth, 1.0)
+    write_mask(files["mask"], mask)
     from posereg.viz import write_png
 
     write_png(files["rgb"], rgb)
     files["model"].write_bytes(mesh.export(file_type="ply"))
-    io.write_json(files["init"], {"R": init[:3, :3].tolist(), "t": init[:3, 3].tolist()})
+    write_json(files["init"], {"R": init[:3, :3].tolist(), "t": init[:3, 3].tolist()})
     return {"files": files, "T": T, "depth": depth, "rgb": rgb}
 
 
@@ -336,7 +339,7 @@ def test_prepare_synth_colour_options(tmp_path, colour):
     assert main([str(a) for a in args + ([] if colour else ["--no-colour"])]) == 0
     plys = sorted((out / "models").glob("obj_*.ply"))
     assert len(plys) == 6  # the 5 procedural objects and one symmetric one
-    assert all((io.read_model(p, 1).colour is not None) == colour for p in plys)
+    assert all((read_model(p, 1).colour is not None) == colour for p in plys)
 
 
 def test_bop_export_refuses_a_colour_image_of_another_camera(tmp_path, capsys):

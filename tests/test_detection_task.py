@@ -14,10 +14,12 @@ from test_pipeline import CentroidPose, write_tiny_bop
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.detections import rle_encode
+from posereg.bop.images import read_mask
 from posereg.bop.results import read_results, write_results
 from posereg.bop.types import Estimate
 from posereg.cli import main
 from posereg.export import ORACLE, export_dataset, sidecar_path
+from posereg.fsutil import write_json
 from posereg.metrics.detection import map_difference, max_estimates_per_image
 from posereg.metrics.detection_eval import detection_scores
 
@@ -39,9 +41,9 @@ def _detection_root(root: Path) -> Path:
         ]
         for im, g in gts.items()
     }
-    io.write_json(scene / "scene_gt_info.json", info)
+    write_json(scene / "scene_gt_info.json", info)
     images = [{"scene_id": 0, "im_id": int(im)} for im in gts]
-    io.write_json(root / "test_targets_bop24.json", images)
+    write_json(root / "test_targets_bop24.json", images)
     (root / "test_targets_bop19.json").unlink()
     return root
 
@@ -144,7 +146,7 @@ def _detections(root: Path, path: Path, scores: dict[tuple[int, int], float]) ->
     gts = ds.scene_gt("test", 0)
     out = []
     for (im, gi), score in scores.items():
-        mask = io.read_mask(ds.mask_path("test", 0, im, gi), (480, 640))
+        mask = read_mask(ds.mask_path("test", 0, im, gi), (480, 640))
         seg = rle_encode(mask)
         out.append(
             {
@@ -231,7 +233,7 @@ def test_bench_makes_detections_with_misses_and_false_ones(root):
     # every instance with a visible pixel and a mask file: image 0's two, image 1's first two (its third is
     # HIDDEN), image 2's one; image 3's mask is missing
     assert [(d["image_id"], d["category_id"]) for d in exact] == [(0, 1), (0, 2), (1, 1), (1, 1), (2, 1)]
-    mask = io.read_mask(ds.mask_path("test", 0, 1, 1), (480, 640))
+    mask = read_mask(ds.mask_path("test", 0, 1, 1), (480, 640))
     assert exact[3]["segmentation"] == rle_encode(mask) and 0.5 <= exact[3]["score"] <= 1.0
     _, wrong = make(ds, "test", miss=1.0, false=1.0, seed=1)  # every instance missed, and named wrongly
     assert [(d["image_id"], d["category_id"]) for d in wrong] == [(0, 2), (0, 1), (1, 2), (1, 2), (2, 2)]

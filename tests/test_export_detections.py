@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from test_pipeline import write_tiny_bop
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.detections import rle_encode
+from posereg.bop.images import read_mask
 from posereg.bop.results import read_results
 from posereg.cli import main
 from posereg.geometry.clouds import erode
@@ -29,7 +29,7 @@ def _detections(root, path, change=lambda m: m, score=1.0) -> list[dict]:
         for gi, g in enumerate(gts):
             p = ds.mask_path("test", 0, im, gi)
             try:
-                mask = io.read_mask(p, (480, 640))
+                mask = read_mask(p, (480, 640))
             except Exception:
                 continue
             seg = rle_encode(change(mask))

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import trimesh
 
-from posereg.bop import io
+from posereg.bop.models import write_model_ply
 from posereg.cli import main
 from posereg.geometry.symmetry import find_symmetries
 from posereg.metrics.symmetry import symmetry_transforms
@@ -59,7 +59,7 @@ def test_cli_writes_a_new_models_info_the_metrics_can_read(tmp_path, capsys):
     d = tmp_path / "models"
     d.mkdir()
     box = trimesh.creation.box(extents=(40, 60, 100))
-    io.write_model_ply(d / "obj_000001.ply", np.asarray(box.vertices), np.asarray(box.faces))
+    write_model_ply(d / "obj_000001.ply", np.asarray(box.vertices), np.asarray(box.faces))
     original = {"1": {"diameter": 123.3, "note": "kept"}}
     (d / "models_info.json").write_text(json.dumps(original))
     assert main(["symmetries", str(d)]) == 0
@@ -83,7 +83,7 @@ def test_cli_shows_each_model_as_it_goes(tmp_path, capsys):
     d = tmp_path / "models"
     box, cyl = trimesh.creation.box(extents=(40, 60, 100)), trimesh.creation.cylinder(30, 100, sections=32)
     for i, m in enumerate((box, cyl), 1):
-        io.write_model_ply(d / f"obj_{i:06d}.ply", np.asarray(m.vertices), np.asarray(m.faces))
+        write_model_ply(d / f"obj_{i:06d}.ply", np.asarray(m.vertices), np.asarray(m.faces))
     started: list[tuple[int, int]] = []
     models_info_with_symmetries(load_models(d), on_start=lambda o, f: started.append((o, f)))
     assert started == [(1, len(box.faces)), (2, len(cyl.faces))]

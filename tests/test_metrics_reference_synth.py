@@ -15,9 +15,11 @@ import pytest
 import trimesh
 from test_metrics_golden import TAUS, THETAS, THETAS_MSPD, _rodrigues, ref_errors, ref_render, ref_vsd
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import read_depth, write_depth
+from posereg.bop.models import write_model_ply
 from posereg.bop.types import Estimate
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 from posereg.metrics import evaluate
 
@@ -62,18 +64,18 @@ def write_dataset(root) -> BopDataset:
     meshes = _meshes()
     info = {}
     for obj_id, m in meshes.items():
-        io.write_model_ply(root / "models" / f"obj_{obj_id:06d}.ply", m.vertices, m.faces)
+        write_model_ply(root / "models" / f"obj_{obj_id:06d}.ply", m.vertices, m.faces)
         V = np.asarray(m.vertices)
         info[str(obj_id)] = {"diameter": float(max(np.linalg.norm(V[:, None] - V[None], axis=2).ravel()))}
     info["2"]["symmetries_continuous"] = [AXIS]
-    io.write_json(root / "models" / "models_info.json", info)
+    write_json(root / "models" / "models_info.json", info)
     scene = root / "test" / "000000"
     gt_json, cams, infos, targets = {}, {}, {}, []
     for im, poses in _gt().items():
         depth, _ = DepthRenderer(K, W, H).render(
             [(meshes[o].vertices, meshes[o].faces) for o, _, _ in poses], [(R, t) for _, R, t in poses]
         )
-        io.write_depth(scene / "depth" / f"{im:06d}.png", depth)
+        write_depth(scene / "depth" / f"{im:06d}.png", depth)
         gt_json[str(im)] = [
             {"obj_id": o, "cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": t.tolist()} for o, R, t in poses
         ]
@@ -81,10 +83,10 @@ def write_dataset(root) -> BopDataset:
         infos[str(im)] = [{"px_count_valid": 1000, "px_count_visib": 900, "visib_fract": 0.9} for _ in poses]
         targets += [{"scene_id": 0, "im_id": im, "obj_id": 1, "inst_count": 2}]
         targets += [{"scene_id": 0, "im_id": im, "obj_id": 2, "inst_count": 1}]
-    io.write_json(scene / "scene_gt.json", gt_json)
-    io.write_json(scene / "scene_camera.json", cams)
-    io.write_json(scene / "scene_gt_info.json", infos)
-    io.write_json(root / "test_targets_bop19.json", targets)
+    write_json(scene / "scene_gt.json", gt_json)
+    write_json(scene / "scene_camera.json", cams)
+    write_json(scene / "scene_gt_info.json", infos)
+    write_json(root / "test_targets_bop19.json", targets)
     return BopDataset(root, "synth")
 
 
@@ -138,7 +140,7 @@ def _reference(ds: BopDataset, ests: list[Estimate]) -> tuple[dict, dict]:
     tp: dict[str, list[float]] = {"vsd": [], "mssd": [], "mspd": []}
     n_gt = 0
     for im, poses in _gt().items():
-        depth = io.read_depth(ds.root / "test" / "000000" / "depth" / f"{im:06d}.png", 1.0)
+        depth = read_depth(ds.root / "test" / "000000" / "depth" / f"{im:06d}.png", 1.0)
         for obj in sorted({o for o, _, _ in poses}):
             gts = [(j, R, t) for j, (o, R, t) in enumerate(poses) if o == obj]
             mine = sorted(

@@ -14,12 +14,16 @@ from tiny_bop import make_tiny_dataset
 
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import write_depth, write_mask
+from posereg.bop.models import model_units_warning, read_model, write_model_ply
 from posereg.bop.results import read_results
+from posereg.bop.types import ObjectModel
 from posereg.cli import main
 from posereg.cli.evaluate import labels
 from posereg.cli.export import file_sha256, provenance
 from posereg.errors import PoseregError
 from posereg.export import export_dataset, sidecar_path
+from posereg.fsutil import write_json
 from posereg.methods.options import MethodSettings
 
 
@@ -82,7 +86,7 @@ def test_export_picks_the_visible_instance_as_bop_counts_it(tmp_path):
     info = json.loads((scene / "scene_gt_info.json").read_text())
     info["0"][0]["visib_fract"] = 0.02  # image 0 holds obj 1 twice (gt 0 and 2): gt 0 is now hidden
     info["0"][2]["visib_fract"] = 0.9
-    io.write_json(scene / "scene_gt_info.json", info)
+    write_json(scene / "scene_gt_info.json", info)
     seen = []
     export_dataset(
         BopDataset(root, "tiny"),
@@ -138,13 +142,13 @@ def test_model_units_against_models_info_and_the_metres_warning(tmp_path):
     from posereg.synth.objects import make_object
 
     m = make_object("drill", 200.0, np.random.default_rng(1))
-    io.write_model_ply(tmp_path / "m.ply", np.asarray(m.vertices) / 1000.0, np.asarray(m.faces))
+    write_model_ply(tmp_path / "m.ply", np.asarray(m.vertices) / 1000.0, np.asarray(m.faces))
     with pytest.raises(PoseregError, match="m.ply: mesh diameter .* looks like metres"):
-        io.read_model(tmp_path / "m.ply", 1, {"diameter": 200.0})
-    model = io.read_model(tmp_path / "m.ply", 1)
-    assert "looks like metres" in io.model_units_warning(model)
-    io.write_model_ply(tmp_path / "mm.ply", np.asarray(m.vertices), np.asarray(m.faces))
-    assert io.model_units_warning(io.read_model(tmp_path / "mm.ply", 1)) is None
+        read_model(tmp_path / "m.ply", 1, {"diameter": 200.0})
+    model = read_model(tmp_path / "m.ply", 1)
+    assert "looks like metres" in model_units_warning(model)
+    write_model_ply(tmp_path / "mm.ply", np.asarray(m.vertices), np.asarray(m.faces))
+    assert model_units_warning(read_model(tmp_path / "mm.ply", 1)) is None
 
 
 def test_register_warns_about_a_model_in_metres_told_mm_and_reads_it_as_metres_on_auto(tmp_path, capsys):
@@ -153,11 +157,11 @@ def test_register_warns_about_a_model_in_metres_told_mm_and_reads_it_as_metres_o
     from posereg.synth.objects import make_object
 
     m = make_object("drill", 200.0, np.random.default_rng(1))
-    io.write_model_ply(tmp_path / "m.ply", np.asarray(m.vertices) / 1000.0, np.asarray(m.faces))
+    write_model_ply(tmp_path / "m.ply", np.asarray(m.vertices) / 1000.0, np.asarray(m.faces))
     depth = np.zeros((480, 640), np.float32)
     depth[200:260, 300:360] = 700.0
-    io.write_depth(tmp_path / "d.png", depth)
-    io.write_mask(tmp_path / "k.png", depth > 0)
+    write_depth(tmp_path / "d.png", depth)
+    write_mask(tmp_path / "k.png", depth > 0)
     args = [
         "register",
         str(tmp_path / "d.png"),
@@ -180,7 +184,7 @@ def test_register_warns_about_a_model_in_metres_told_mm_and_reads_it_as_metres_o
 
 def test_camera_depth_scale_is_required_unless_given(tmp_path):
     K = [572.4, 0, 325.3, 0, 573.6, 242.0, 0, 0, 1]
-    io.write_json(tmp_path / "c.json", {"0": {"cam_K": K}})
+    write_json(tmp_path / "c.json", {"0": {"cam_K": K}})
     with pytest.raises(PoseregError, match="image 0 has no depth_scale"):
         io.read_scene_camera(tmp_path / "c.json")
     assert io.read_scene_camera(tmp_path / "c.json", depth_scale=0.1)[0].depth_scale == 0.1
@@ -217,7 +221,7 @@ def test_learned_source_cloud_is_keyed_by_the_mesh(tmp_path):
     save_checkpoint(tmp_path / "c.pt", build_model(cfg.model), cfg.model, train_config=cfg.to_dict(), step=0)
     lm = LearnedMethod(tmp_path / "c.pt", device="cpu")
     a, b = (make_object(k, 200.0, np.random.default_rng(1)) for k in ("drill", "jug"))
-    ma, mb = (io.ObjectModel(0, np.asarray(m.vertices), np.asarray(m.faces), 200.0) for m in (a, b))
+    ma, mb = (ObjectModel(0, np.asarray(m.vertices), np.asarray(m.faces), 200.0) for m in (a, b))
     src_a, src_b = lm.source_for(ma), lm.source_for(mb)  # both obj_id 0, as the CLI loads them
     assert not np.allclose(src_a, src_b)
     assert lm.source_for(ma) is src_a  # still drawn once per mesh

@@ -13,10 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import read_mask, write_depth, write_mask
+from posereg.bop.models import write_model_ply
 from posereg.bop.results import HEADER, read_results
 from posereg.export import export_dataset
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import diameter_of, euler_zyx, rotation_error_deg
 from posereg.methods.base import RegistrationMethod, RegistrationResult
@@ -56,9 +58,9 @@ def write_tiny_bop(root: Path) -> Path:
     meshes = _meshes()
     info = {}
     for obj_id, m in meshes.items():
-        io.write_model_ply(root / "models" / f"obj_{obj_id:06d}.ply", m.vertices, m.faces)
+        write_model_ply(root / "models" / f"obj_{obj_id:06d}.ply", m.vertices, m.faces)
         info[str(obj_id)] = {"diameter": diameter_of(m.vertices)}
-    io.write_json(root / "models" / "models_info.json", info)
+    write_json(root / "models" / "models_info.json", info)
     scene = root / "test" / "000000"
     renderer = DepthRenderer(K, W, H)
     cams, gts, targets = {}, {}, []
@@ -68,13 +70,13 @@ def write_tiny_bop(root: Path) -> Path:
             [(R, np.array(t)) for _, R, t in poses],
         )
         if im != 2:
-            io.write_depth(scene / "depth" / f"{im:06d}.png", depth, DEPTH_SCALE)
+            write_depth(scene / "depth" / f"{im:06d}.png", depth, DEPTH_SCALE)
         for gi in range(len(poses)):
             mask = label == gi
             if im == 1 and gi == 2:
                 mask = np.zeros_like(mask)  # empty mask → failure
             if not (im == 3 and gi == 0):  # missing mask → failure
-                io.write_mask(scene / "mask_visib" / f"{im:06d}_{gi:06d}.png", mask)
+                write_mask(scene / "mask_visib" / f"{im:06d}_{gi:06d}.png", mask)
         cams[str(im)] = {"cam_K": K.ravel().tolist(), "depth_scale": DEPTH_SCALE}
         gts[str(im)] = [
             {"obj_id": o, "cam_R_m2c": R.ravel().tolist(), "cam_t_m2c": list(t)} for o, R, t in poses
@@ -83,9 +85,9 @@ def write_tiny_bop(root: Path) -> Path:
         for o, _, _ in poses:
             counts[o] = counts.get(o, 0) + 1
         targets += [{"scene_id": 0, "im_id": im, "obj_id": o, "inst_count": n} for o, n in counts.items()]
-    io.write_json(scene / "scene_camera.json", cams)
-    io.write_json(scene / "scene_gt.json", gts)
-    io.write_json(root / "test_targets_bop19.json", targets)
+    write_json(scene / "scene_camera.json", cams)
+    write_json(scene / "scene_gt.json", gts)
+    write_json(root / "test_targets_bop19.json", targets)
     return root
 
 
@@ -140,7 +142,7 @@ def validate_csv(path: Path, ds: BopDataset) -> list:
 def test_estimate_pose_one_frame(tiny):
     cam = tiny.scene_camera("test", 0)[0]
     depth = tiny.depth("test", 0, 0, cam)
-    mask = io.read_mask(tiny.mask_path("test", 0, 0, 0), depth.shape)
+    mask = read_mask(tiny.mask_path("test", 0, 0, 0), depth.shape)
     res = estimate_pose(depth, mask, cam.K, tiny.model(1), make_method("ransac+icp"))
     obj, R, t = POSES[0][0]
     assert rotation_error_deg(res.R, R) < 2.0 and np.linalg.norm(res.t - np.array(t)) < 5.0

@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 from test_cli_register import KARG, K, drill_view
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import read_depth, read_mask, write_depth, write_mask
+from posereg.bop.models import read_model, write_model_ply
 from posereg.cli import main
+from posereg.fsutil import write_json
 from posereg.geometry.plausibility import implausible
 from posereg.methods.base import RegistrationResult, View
 from posereg.pipeline import MIN_MATCHES, MIN_SUPPORT_PX, flag_support
@@ -33,16 +35,16 @@ def frame(tmp_path_factory) -> dict:
     depth = np.where(depth > 0, depth, 1000.0 + 0.2 * v).astype(np.float32)  # (H, W) mm, table behind
     mask = label == 0
     files = {k: d / n for k, n in [("depth", "depth.png"), ("mask", "mask.png"), ("model", "obj_000001.ply")]}
-    io.write_depth(files["depth"], depth, 0.1)
-    io.write_mask(files["mask"], mask)
-    io.write_model_ply(files["model"], V, F)
-    io.write_model_ply(d / "model_cm.ply", V / 10.0, F)
-    io.write_mask(d / "inverted.png", ~mask)
+    write_depth(files["depth"], depth, 0.1)
+    write_mask(files["mask"], mask)
+    write_model_ply(files["model"], V, F)
+    write_model_ply(d / "model_cm.ply", V / 10.0, F)
+    write_mask(d / "inverted.png", ~mask)
     patch = np.zeros_like(mask)
     patch[20:24, 20:24] = True  # 16 px of table, far from the drill
-    io.write_mask(d / "patch.png", patch)
-    io.write_json(d / "camera.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
-    diameter = io.read_model(files["model"], 1).diameter
+    write_mask(d / "patch.png", patch)
+    write_json(d / "camera.json", {"0": {"cam_K": K.ravel().tolist(), "depth_scale": 0.1}})
+    diameter = read_model(files["model"], 1).diameter
     return {"dir": d, **files, "depth_mm": depth, "mask_b": mask, "patch": patch, "diameter": diameter}
 
 
@@ -64,9 +66,9 @@ def test_float_tiff_depth_goes_through_the_check(frame, tmp_path):
     depth, mask, d = frame["depth_mm"], frame["mask_b"], frame["diameter"]
     for name, stored, ok in (("mm.tif", depth, True), ("m.tif", depth / 1000.0, False)):
         assert cv2.imwrite(str(tmp_path / name), stored.astype(np.float32))
-        read = io.read_depth(tmp_path / name, 1.0)
+        read = read_depth(tmp_path / name, 1.0)
         assert (implausible(read, mask, K, d) is None) == ok, name
-    assert implausible(io.read_depth(tmp_path / "m.tif", 1.0), mask, K, d)[0] == "depth"
+    assert implausible(read_depth(tmp_path / "m.tif", 1.0), mask, K, d)[0] == "depth"
 
 
 def _digest(paths) -> dict:
@@ -155,7 +157,7 @@ def _refused(ds: BopDataset, split: str) -> list[tuple[int, int, int, str]]:
         depth = ds.depth(split, t.scene_id, t.im_id, cam)
         for g, gt in enumerate(ds.scene_gt(split, t.scene_id)[t.im_id]):
             if gt.obj_id == t.obj_id:
-                mask = io.read_mask(ds.mask_path(split, t.scene_id, t.im_id, g), depth.shape)
+                mask = read_mask(ds.mask_path(split, t.scene_id, t.im_id, g), depth.shape)
                 why = implausible(depth, mask, cam.K, ds.models_info[t.obj_id]["diameter"])
                 if why is not None:
                     out.append((t.scene_id, t.im_id, t.obj_id, why[1]))
@@ -167,7 +169,7 @@ def test_min_score_flags_a_pose_below_it_and_exits_3(frame, tmp_path, capsys):
 
     dets = tmp_path / "dets.json"  # the frame's own mask, detected with confidence 0.5
     entry = {"scene_id": 0, "image_id": 0, "category_id": 1, "score": 0.5, "bbox": [0, 0, 1, 1]}
-    io.write_json(dets, [{**entry, "segmentation": rle_encode(frame["mask_b"])}])
+    write_json(dets, [{**entry, "segmentation": rle_encode(frame["mask_b"])}])
     base = ["register", str(frame["depth"]), str(dets), str(frame["model"])]
     base += ["--camera", str(frame["dir"] / "camera.json"), "--method", "icp"]
     assert main([*base, "--out", str(tmp_path / "free.json")]) == 0

@@ -14,10 +14,14 @@ import trimesh
 from test_cli_register import KARG, R_GT, T_GT, H, K, W, frame  # noqa: F401 (frame: the fixture)
 
 from posereg.bop import io
+from posereg.bop.images import read_depth, read_depth_file, write_mask
+from posereg.bop.models import read_model, resolve_mesh_units
 from posereg.bop.types import ObjectModel
 from posereg.cameras import read_camera
 from posereg.cli import main
+from posereg.fsutil import write_json
 from posereg.geometry.transforms import axis_angle
+from posereg.units import MM_PER
 
 # float32 metres hold a 700 mm depth to 2^-24 relative (4e-5 mm); the PNG's 0.1 mm steps are exact in it
 DEPTH_TOL_MM = 1e-4
@@ -51,7 +55,7 @@ def init(tmp_path_factory) -> Path:
     """A pose 8° and ~10 mm off the GT: ICP has to move it."""
     p = tmp_path_factory.mktemp("init") / "init.json"
     R0 = axis_angle(np.array([1.0, -0.5, 0.3]), np.radians(8.0)) @ R_GT
-    io.write_json(p, {"R": R0.tolist(), "t": (T_GT + [6.0, -4.0, 8.0]).tolist()})
+    write_json(p, {"R": R0.tolist(), "t": (T_GT + [6.0, -4.0, 8.0]).tolist()})
     return p
 
 
@@ -81,7 +85,7 @@ def reference(fr, init, tmp_path_factory) -> dict:
 
 def _float_depth(fr, d: Path, kind: str) -> tuple[Path, list]:
     """The frame's depth written as ``kind``, missing pixels as NaN and +inf; the options that read it."""
-    mm = io.read_depth(fr["depth"], 0.1).astype(np.float64)  # (H, W) mm
+    mm = read_depth(fr["depth"], 0.1).astype(np.float64)  # (H, W) mm
     holes = np.where(mm > 0, 0.0, np.nan)
     holes[:, ::2] = np.where(mm[:, ::2] > 0, 0.0, np.inf)
     if kind == "tiff-m":  # a simulator's float32 metres, read by OpenCV's TIFF writer
@@ -126,8 +130,8 @@ def test_each_depth_format_reads_as_the_png_and_gives_its_pose(kind, fr, init, r
     path, opts = _float_depth(fr, tmp_path, kind)
     units = opts[opts.index("--depth-units") + 1] if "--depth-units" in opts else None
     scale = opts[opts.index("--depth-scale") + 1] if "--depth-scale" in opts else 1.0
-    mm, used, how = io.read_depth_file(path, scale, units, "--depth-scale" in opts)
-    png = io.read_depth(fr["depth"], 0.1)
+    mm, used, how = read_depth_file(path, scale, units, "--depth-scale" in opts)
+    png = read_depth(fr["depth"], 0.1)
     assert mm.shape == png.shape and used == DEPTHS[kind][0]
     np.testing.assert_allclose(mm, png, atol=DEPTH_TOL_MM)  # NaN and inf read as 0 (missing), as the PNG's
     assert ("guessed" in how) == DEPTHS[kind][1]
@@ -165,7 +169,7 @@ def test_bad_depth_files_are_one_line_and_exit_2(fr, tmp_path, capsys):
 def _mesh(fr, d: Path, name: str, units: str) -> Path:
     """The frame's PLY (mm) exported by trimesh as ``name`` in ``units``."""
     ply = trimesh.load(fr["model"], process=False)
-    mesh = trimesh.Trimesh(ply.vertices / io.MM_PER[units], ply.faces, process=False)
+    mesh = trimesh.Trimesh(ply.vertices / MM_PER[units], ply.faces, process=False)
     p = d / name
     data = mesh.export(file_type=p.suffix[1:])
     p.write_bytes(data.encode() if isinstance(data, str) else data)
@@ -187,13 +191,11 @@ MESHES = {  # file, its units, --mesh-units, what the JSON says was used and the
 def test_each_mesh_format_and_unit_gives_the_ply_s_pose(case, fr, init, reference, tmp_path, capsys):
     name, units, option, used, why = MESHES[case]
     if name.startswith("obj_"):  # BOP's models_info.json: the diameter in mm
-        io.write_json(
-            tmp_path / "models_info.json", {"1": {"diameter": io.read_model(fr["model"], 1).diameter}}
-        )
+        write_json(tmp_path / "models_info.json", {"1": {"diameter": read_model(fr["model"], 1).diameter}})
     path = _mesh(fr, tmp_path, name, units)
-    obj, got, how = io.resolve_mesh_units(io.read_model(path, 1), option, lambda d: 100.0 < d < 1000.0)
+    obj, got, how = resolve_mesh_units(read_model(path, 1), option, lambda d: 100.0 < d < 1000.0)
     np.testing.assert_allclose(
-        obj.vertices.min(axis=0), io.read_model(fr["model"], 1).vertices.min(axis=0), atol=1e-3
+        obj.vertices.min(axis=0), read_model(fr["model"], 1).vertices.min(axis=0), atol=1e-3
     )
     pose = _pose(fr, tmp_path, init, None, path, ("--K", KARG), "--mesh-units", option)
     assert pose["mesh_units"] == used == got and why in pose["mesh_units_from"], pose["mesh_units_from"]
@@ -204,7 +206,7 @@ def test_each_mesh_format_and_unit_gives_the_ply_s_pose(case, fr, init, referenc
 def test_mesh_units_that_cannot_be_resolved_are_one_line_and_exit_2(fr, tmp_path, capsys):
     base = [fr["depth"], fr["mask"]]
     opts = ["--K", KARG, "--depth-scale", 0.1, "--method", "icp", "--no-icp"]
-    mm = io.read_model(fr["model"], 1).diameter
+    mm = read_model(fr["model"], 1).diameter
     odd = tmp_path / "odd.stl"  # 2.5 across: a 2.5 mm, 2.5 cm or 2.5 m object; the 200 mm drill fits none
     ply = trimesh.load(fr["model"], process=False)
     odd_mesh = trimesh.Trimesh(ply.vertices * 2.5 / mm, ply.faces, process=False)
@@ -215,7 +217,7 @@ def test_mesh_units_that_cannot_be_resolved_are_one_line_and_exit_2(fr, tmp_path
     (tmp_path / "b").mkdir()
     stl = _mesh(fr, tmp_path / "b", "obj_000001.stl", "m")
     info = {"1": {"diameter": 3.0 * mm}}  # 3000× the mesh's size: not 1, 10 or 1000
-    io.write_json(tmp_path / "b" / "models_info.json", info)
+    write_json(tmp_path / "b" / "models_info.json", info)
     _one_line_exit_2(["register", *base, stl, *opts], capsys, str(stl), "models_info.json says", "3e+03")
     bad = ["register", *base, stl, *opts, "--mesh-units", "inch"]
     _one_line_exit_2(bad, capsys, "--mesh-units", "'inch'")
@@ -355,7 +357,7 @@ def test_pose_units_m_writes_t_in_metres_and_reads_back_as_init(fr, init, refere
     np.testing.assert_allclose(pose["R"], reference["R"], atol=0)
     assert "t (m)" in capsys.readouterr().out
     back = tmp_path / "back.json"  # the metres pose as --init: ICP starts where it ended, in mm
-    io.write_json(back, {k: pose[k] for k in ("R", "t", "pose_units")})
+    write_json(back, {k: pose[k] for k in ("R", "t", "pose_units")})
     again = _pose(fr, tmp_path, back)
     _same_pose(again, reference)
     args = ["register", fr["depth"], fr["mask"], fr["model"], "--K", KARG, "--pose-units", "km"]
@@ -387,7 +389,7 @@ def test_the_readme_s_realsense_example_runs_as_written(tmp_path, monkeypatch, c
     depth, label = DepthRenderer(cam.K, cam.width, cam.height).render([(V, F)], [(R_GT, T_GT)])
     monkeypatch.chdir(tmp_path)
     assert cv2.imwrite("depth.tiff", np.where(depth > 0, depth / 1000.0, np.nan).astype(np.float32))
-    io.write_mask(tmp_path / "mask.png", label == 0)
+    write_mask(tmp_path / "mask.png", label == 0)
     Path("part.stl").write_bytes(trimesh.Trimesh(V / 1000.0, F).export(file_type="stl"))
     assert main(argv[1:]) == 0, capsys.readouterr().err
     pose = json.loads(Path("pose.json").read_text())
@@ -409,7 +411,7 @@ def test_a_small_mesh_in_mm_that_cm_would_also_fit_stays_mm():
     V = np.array([[0, 0, 0], [30.0, 0, 0], [0, 30.0, 0], [0, 0, 30.0]])
     F = np.array([[0, 1, 2], [0, 1, 3], [0, 2, 3], [1, 2, 3]])
     model = ObjectModel(1, V, F, float(np.linalg.norm(V[1] - V[2])), path=Path("part.stl"))
-    obj, used, how = io.resolve_mesh_units(model, "auto", lambda d: 10.0 < d < 1000.0)  # mm and cm fit
+    obj, used, how = resolve_mesh_units(model, "auto", lambda d: 10.0 < d < 1000.0)  # mm and cm fit
     assert used == "mm" and obj.diameter == model.diameter and "cm too" in how
-    obj, used, how = io.resolve_mesh_units(model, "auto", lambda d: 100.0 < d < 1000.0)  # only cm fits
+    obj, used, how = resolve_mesh_units(model, "auto", lambda d: 100.0 < d < 1000.0)  # only cm fits
     assert used == "cm" and obj.diameter == pytest.approx(10 * model.diameter) and "only cm" in how

@@ -11,9 +11,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from posereg.bop import io
 from posereg.bop.detections import rle_encode
+from posereg.bop.images import read_depth, read_image, read_mask, write_depth, write_mask
+from posereg.bop.models import read_model, write_model_ply
 from posereg.cli import main
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import axis_angle, diameter_of, rotation_error_deg
 from posereg.synth.objects import make_object
@@ -61,23 +63,23 @@ def scene(tmp_path_factory) -> dict[str, Path]:
         "labels": d / "labels.png",
         "map": d / "map.json",
     }
-    io.write_depth(files["depth"], depth, 0.1)
+    write_depth(files["depth"], depth, 0.1)
     info, labels = {}, np.zeros((H, W), np.uint8)
     for i, (o, m) in enumerate(meshes.items()):
-        io.write_model_ply(files["models"] / f"obj_{o:06d}.ply", np.asarray(m.vertices), np.asarray(m.faces))
+        write_model_ply(files["models"] / f"obj_{o:06d}.ply", np.asarray(m.vertices), np.asarray(m.faces))
         info[str(o)] = {"diameter": diameter_of(np.asarray(m.vertices))}
         files[f"mask{o}"] = d / f"mask{o}.png"
-        io.write_mask(files[f"mask{o}"], label == i)
+        write_mask(files[f"mask{o}"], label == i)
         labels[label == i] = LABELS[o]
-    io.write_json(files["models"] / "models_info.json", info)
-    io.write_mask(d / "unused.png", labels > 0)
+    write_json(files["models"] / "models_info.json", info)
+    write_mask(d / "unused.png", labels > 0)
     import cv2
 
     cv2.imwrite(str(files["labels"]), labels)
-    io.write_json(files["map"], {str(v): o for o, v in LABELS.items()})
+    write_json(files["map"], {str(v): o for o, v in LABELS.items()})
     files["dets"] = d / "dets.json"
     entry = {"scene_id": 2, "image_id": 3, "bbox": [0, 0, 1, 1], "time": 0.1}
-    io.write_json(
+    write_json(
         files["dets"],
         [
             {**entry, "category_id": 2, "score": 0.5, "segmentation": rle_encode(label == 1)},
@@ -197,7 +199,7 @@ def test_one_model_for_every_label_and_the_model_s_own_detections(scene, tmp_pat
 
 def test_an_instance_that_fails_is_a_record_and_exit_3_the_others_keep_their_poses(scene, tmp_path, capsys):
     everything = tmp_path / "all.png"
-    io.write_mask(everything, np.ones((H, W), bool))  # an inverted mask: the plausibility check refuses it
+    write_mask(everything, np.ones((H, W), bool))  # an inverted mask: the plausibility check refuses it
     how = [*masks_with_ids(scene), "--mask", f"{everything}:2"]
     got = multi(scene, tmp_path, how, ICP, rc=3)
     assert [("error" in r) for r in got] == [False, False, True]
@@ -221,15 +223,15 @@ def test_overlay_draws_each_instance_outline_box_and_axes(scene, tmp_path):
     overlay, grey = tmp_path / "o.png", tmp_path / "grey.png"
     write_png(grey, np.full((H, W, 3), 90, np.uint8))
     recs = multi(scene, tmp_path, masks_with_ids(scene), ICP, "--overlay", overlay, "--rgb", grey)
-    img = io.read_image(overlay).astype(int)  # (H, W, 3)
+    img = read_image(overlay).astype(int)  # (H, W, 3)
     for i, rec in enumerate(recs):
         o = rec["obj_id"]
-        mesh = io.read_model(model(scene, o), o)
+        mesh = read_model(model(scene, o), o)
         R, t = np.array(rec["R"]), np.array(rec["t"])
         tint = np.all(img == (0.6 * 90 + 0.4 * np.array(PALETTE[i])).astype(np.uint8), axis=2)  # (H, W)
         # the silhouette's fill, but for its outline, box and axis lines; none over the other instance
-        assert tint[io.read_mask(scene[f"mask{o}"])].mean() > 0.6
-        assert tint[io.read_mask(scene[f"mask{3 - o}"])].mean() == 0.0
+        assert tint[read_mask(scene[f"mask{o}"])].mean() > 0.6
+        assert tint[read_mask(scene[f"mask{3 - o}"])].mean() == 0.0
 
         lo, hi = mesh.vertices.min(0), mesh.vertices.max(0)
         for corner in (lo, hi, np.array([lo[0], hi[1], lo[2]])):  # box corners: the instance's colour near
@@ -247,16 +249,16 @@ def test_save_ply_writes_each_instance_s_cloud_and_posed_model(scene, tmp_path):
 
     plys = tmp_path / "plys"
     recs = multi(scene, tmp_path, masks_with_ids(scene), ICP, "--save-ply", plys)
-    depth = io.read_depth(scene["depth"], 0.1)
+    depth = read_depth(scene["depth"], 0.1)
     for i, rec in enumerate(recs):
         o = rec["obj_id"]
         stem = plys / f"{i:02d}_obj_{o:06d}_"
         target = trimesh.load(f"{stem}target.ply")
         np.testing.assert_allclose(
-            target.vertices, backproject(depth, io.read_mask(scene[f"mask{o}"]), K), atol=1e-4
+            target.vertices, backproject(depth, read_mask(scene[f"mask{o}"]), K), atol=1e-4
         )
         posed = trimesh.load(f"{stem}model.ply", process=False)
-        V = io.read_model(model(scene, o), o).vertices
+        V = read_model(model(scene, o), o).vertices
         np.testing.assert_allclose(
             posed.vertices, V @ np.array(rec["R"]).T + rec["t"], atol=1e-3
         )  # float32 PLY
@@ -268,15 +270,15 @@ def test_save_ply_writes_each_instance_s_cloud_and_posed_model(scene, tmp_path):
 def _bad(s: dict, d: Path) -> dict[str, tuple[list, object, str]]:
     """case → (the arguments after DEPTH, the file the line must name, what it must say)."""
     small = d / "small.png"
-    io.write_mask(small, np.ones((240, 320), bool))
+    write_mask(small, np.ones((240, 320), bool))
     partial = d / "partial.json"
-    io.write_json(partial, {"3": 1})
+    write_json(partial, {"3": 1})
     other = d / "other.json"
     entry = {"scene_id": 2, "image_id": 3, "bbox": [0, 0, 1, 1], "score": 0.9}
-    mask = io.read_mask(s["mask1"])
-    io.write_json(other, [{**entry, "category_id": 99, "segmentation": rle_encode(mask)}])
+    mask = read_mask(s["mask1"])
+    write_json(other, [{**entry, "category_id": 99, "segmentation": rle_encode(mask)}])
     two = d / "two.json"
-    io.write_json(
+    write_json(
         two, [{**entry, "category_id": 1, "image_id": k, "segmentation": rle_encode(mask)} for k in (3, 4)]
     )
     info = s["models"] / "models_info.json"
@@ -342,9 +344,7 @@ BAD = [
 def test_bad_input_is_one_line_naming_the_file_and_exit_2(scene, tmp_path, capsys, case):
     m = scene["mask1"].parent / "m.ply"
     if not m.is_file():
-        io.write_model_ply(
-            m, io.read_model(model(scene, 1), 1).vertices, io.read_model(model(scene, 1), 1).faces
-        )
+        write_model_ply(m, read_model(model(scene, 1), 1).vertices, read_model(model(scene, 1), 1).faces)
     how, culprit, problem = _bad(scene, tmp_path)[case]
     rc = run(["register", scene["depth"], *how, "--K", KARG, "--depth-scale", 0.1, *ICP])
     cap = capsys.readouterr()
@@ -406,13 +406,13 @@ def test_the_library_registers_the_frame_in_one_batch_with_estimate_pose_s_poses
     from posereg.methods.registry import make_method
     from posereg.pipeline import estimate_pose
 
-    depth = io.read_depth(scene["depth"], 0.1)
+    depth = read_depth(scene["depth"], 0.1)
     method = make_method("icp")
     calls = []
     batch = method.register_batch
     method.register_batch = lambda *a, **k: calls.append(len(a[0])) or batch(*a, **k)  # type: ignore[method-assign]
-    objs = {o: io.read_model(model(scene, o), o) for o in POSES}
-    masks = {o: io.read_mask(scene[f"mask{o}"]) for o in POSES}
+    objs = {o: read_model(model(scene, o), o) for o in POSES}
+    masks = {o: read_mask(scene[f"mask{o}"]) for o in POSES}
     done = register_frame(depth, K, [FrameInstance(masks[o], objs[o], f"m{o}", o) for o in POSES], method)
     assert calls == [2]  # one call for the frame's two instances
     for r, o in zip(done, POSES, strict=True):

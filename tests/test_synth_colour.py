@@ -9,7 +9,8 @@ import pytest
 import trimesh
 
 from posereg._open3d import o3d
-from posereg.bop import io as bio
+from posereg.bop.images import read_depth, read_mask
+from posereg.bop.models import write_model_ply
 from posereg.geometry.colour import SurfaceColour
 from posereg.geometry.render import MeshHits
 from posereg.geometry.surface import SurfaceDistance
@@ -64,14 +65,14 @@ def _visible_colours(root: Path, obj_ids=None, min_visib: float = 0.3, models_ro
     infos = json.loads((scene / "scene_gt_info.json").read_text())
     for im, insts in gts.items():
         rgb = cv2.imread(str(scene / "rgb" / f"{int(im):06d}.png"))[..., ::-1] / 255.0  # (H, W, 3)
-        depth = bio.read_depth(scene / "depth" / f"{int(im):06d}.png")  # (H, W) mm
+        depth = read_depth(scene / "depth" / f"{int(im):06d}.png")  # (H, W) mm
         for g, (gt, info) in enumerate(zip(insts, infos[im], strict=True)):
             if info["visib_fract"] < min_visib or (obj_ids is not None and gt["obj_id"] not in obj_ids):
                 continue
             if gt["obj_id"] not in models:
                 models[gt["obj_id"]] = _model_colours(models_root / "models" / f"obj_{gt['obj_id']:06d}.ply")
             points, colours = models[gt["obj_id"]]
-            mask = bio.read_mask(scene / "mask_visib" / f"{int(im):06d}_{g:06d}.png")
+            mask = read_mask(scene / "mask_visib" / f"{int(im):06d}_{g:06d}.png")
             mask = cv2.erode(mask.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
             R, t = np.reshape(gt["cam_R_m2c"], (3, 3)), np.asarray(gt["cam_t_m2c"])
             Vc = points @ R.T + t  # (F, 3)
@@ -100,7 +101,7 @@ def test_coloured_ply_round_trips_through_trimesh(tmp_path):
     mesh = trimesh.creation.icosphere(subdivisions=2, radius=50.0)
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
     colours = np.random.default_rng(0).integers(0, 256, size=(len(V), 3)).astype(np.uint8)
-    bio.write_model_ply(tmp_path / "c.ply", V, F, colours)
+    write_model_ply(tmp_path / "c.ply", V, F, colours)
     header = (tmp_path / "c.ply").read_bytes().split(b"end_header")[0].decode()
     assert "property uchar red\nproperty uchar green\nproperty uchar blue\nelement face" in header  # no alpha
     back = trimesh.load(tmp_path / "c.ply", process=False, force="mesh")
@@ -108,11 +109,11 @@ def test_coloured_ply_round_trips_through_trimesh(tmp_path):
     np.testing.assert_allclose(back.vertices, V, atol=1e-4)
     np.testing.assert_array_equal(back.faces, F)
     # without colours: exactly what it wrote before colours existed (trimesh's plain export)
-    bio.write_model_ply(tmp_path / "p.ply", V, F)
+    write_model_ply(tmp_path / "p.ply", V, F)
     assert (tmp_path / "p.ply").read_bytes() == trimesh.Trimesh(V, F, process=False).export(file_type="ply")
     assert trimesh.load(tmp_path / "p.ply", process=False, force="mesh").visual.kind is None
     with pytest.raises(ValueError, match="uint8"):
-        bio.write_model_ply(tmp_path / "x.ply", V, F, colours.astype(np.float32))
+        write_model_ply(tmp_path / "x.ply", V, F, colours.astype(np.float32))
 
 
 def test_refine_keeps_the_surface_and_the_original_vertices():
@@ -194,7 +195,7 @@ def test_shade_is_lambert_plus_ambient_through_gain_white_balance_and_gamma():
 def test_depth_masks_and_gt_are_the_colourless_bytes(coloured, colourless):
     for pattern in ("test/*/depth/*.png", "test/*/mask/*.png", "test/*/mask_visib/*.png"):
         for rel in _files(coloured, pattern):
-            read = bio.read_depth if "depth" in pattern else bio.read_mask
+            read = read_depth if "depth" in pattern else read_mask
             np.testing.assert_array_equal(read(coloured / rel), read(colourless / rel), err_msg=str(rel))
     for rel in _files(coloured, "test/*/*.json") + ["models/models_info.json", "test_targets_bop19.json"]:
         assert json.loads((coloured / rel).read_text()) == json.loads((colourless / rel).read_text()), rel
@@ -245,9 +246,9 @@ def test_a_models_folder_renders_its_own_vertex_colours(tmp_path):
         mesh = make_object(kind, 160.0, rng)
         painted = paint_mesh(mesh.vertices, mesh.faces, rng, max_vertices=8000)
         path = models / f"obj_{obj_id:06d}.ply"
-        bio.write_model_ply(path, painted.vertices, painted.faces, painted.colours)
+        write_model_ply(path, painted.vertices, painted.faces, painted.colours)
     mesh = make_object("hammer", 160.0, rng)
-    bio.write_model_ply(models / "obj_000004.ply", mesh.vertices, mesh.faces)  # no colour: a flat albedo
+    write_model_ply(models / "obj_000004.ply", mesh.vertices, mesh.faces)  # no colour: a flat albedo
     _write_textured_box(models / "obj_000005.ply")
     out = tmp_path / "ds"
     generate_dataset(out, models_dir=models, scenes=1, images_per_scene=3, seed=2, splits=("test",))

@@ -6,6 +6,7 @@ import numpy as np
 
 from posereg import outputs
 from posereg.bop import io
+from posereg.bop.images import read_mask
 from posereg.geometry.transforms import rotation_error_deg
 from posereg.synth.sequence import generate_sequence
 
@@ -23,7 +24,7 @@ def test_the_scene_stays_put_while_the_camera_turns_by_its_step(tmp_path):
         t_w2c = np.asarray(raw[str(k)]["cam_t_w2c"])
         g = gts[k][0]
         world.append((R_w2c.T @ g.R, R_w2c.T @ (np.ravel(g.t) - t_w2c)))  # the object in the world frame
-        assert io.read_mask(scene / "mask_visib" / f"{k:06d}_000000.png").any()
+        assert read_mask(scene / "mask_visib" / f"{k:06d}_000000.png").any()
         assert cams[k].K.shape == (3, 3)
     # the object does not move in the world (JSON floats: 1e-6 relative rounding of mm-sized values)
     assert rotation_error_deg(world[0][0], world[1][0]) < 1e-3

@@ -8,6 +8,8 @@ import pytest
 
 from posereg.bop import BopDataset
 from posereg.bop import io as bio
+from posereg.bop.images import read_mask
+from posereg.bop.models import write_model_ply
 from posereg.errors import PoseregError
 from posereg.geometry.render import DepthRenderer
 from posereg.synth import generate_dataset
@@ -108,7 +110,7 @@ def test_layout_is_complete_and_reads_with_posereg_bop(noisy):
             assert depth.shape == (480, 640) and 0.5 < (depth > 0).mean() < 1.0
             assert (ds.image_path(split, sid, im_id, "rgb")).is_file()
             for visib in (False, True):
-                bio.read_mask(ds.mask_path(split, sid, im_id, g, visib=visib), depth.shape)
+                read_mask(ds.mask_path(split, sid, im_id, g, visib=visib), depth.shape)
             np.testing.assert_allclose(gt.R @ gt.R.T, np.eye(3), atol=1e-9)
             assert 300 < gt.t[2] < 1800  # objects 0.5–1.5 m away, give or take their layout
         per_image = [len(v) for v in ds.scene_gt(split, 0).values()]
@@ -126,7 +128,7 @@ def test_gt_poses_reproduce_the_masks(noisy_plain):
     for split in SPLITS:
         for sid, im_id, g, gt, info, camera in _instances(ds, split):
             model = ds.model(gt.obj_id)
-            mask = bio.read_mask(ds.mask_path(split, sid, im_id, g, visib=False))
+            mask = read_mask(ds.mask_path(split, sid, im_id, g, visib=False))
             rendered = renderer.render([(model.vertices, model.faces)], [(gt.R, gt.t)])[0] > 0
             assert _iou(rendered, mask) > 0.98
             if info.px_count_all >= 1000:
@@ -141,8 +143,8 @@ def test_gt_info_is_consistent_with_the_masks_and_depth(noisy):
     k = np.ones((7, 7), np.uint8)
     for split in SPLITS:
         for sid, im_id, g, _gt, info, camera in _instances(ds, split):
-            mask = bio.read_mask(ds.mask_path(split, sid, im_id, g, visib=False))
-            visib = bio.read_mask(ds.mask_path(split, sid, im_id, g, visib=True))
+            mask = read_mask(ds.mask_path(split, sid, im_id, g, visib=False))
+            visib = read_mask(ds.mask_path(split, sid, im_id, g, visib=True))
             depth = ds.depth(split, sid, im_id, camera)
             assert info.px_count_all == mask.sum()
             assert info.px_count_valid == (mask & (depth > 0)).sum()
@@ -167,8 +169,8 @@ def test_clean_depth_agrees_with_gt_poses_and_exact_visible_masks(clean):
     renderer = DepthRenderer(LM_K, 640, 480)
     for sid, im_id, g, gt, info, camera in _instances(ds, "train"):
         model = ds.model(gt.obj_id)
-        visib = bio.read_mask(ds.mask_path("train", sid, im_id, g, visib=True))
-        mask = bio.read_mask(ds.mask_path("train", sid, im_id, g, visib=False))
+        visib = read_mask(ds.mask_path("train", sid, im_id, g, visib=True))
+        mask = read_mask(ds.mask_path("train", sid, im_id, g, visib=False))
         assert visib.sum() == info.px_count_visib and not (visib & ~mask).any()
         x, y, w, h = info.bbox_visib
         if info.px_count_visib:
@@ -270,7 +272,7 @@ def test_with_bop_models_folder(tmp_path):
     assert 3 <= len(gts) <= 5
     for g, gt in enumerate(gts):
         model = ds.model(gt.obj_id)
-        mask = bio.read_mask(ds.mask_path("test", 0, 0, g, visib=False))
+        mask = read_mask(ds.mask_path("test", 0, 0, g, visib=False))
         assert _iou(renderer.render([(model.vertices, model.faces)], [(gt.R, gt.t)])[0] > 0, mask) > 0.98
 
 
@@ -296,7 +298,7 @@ def test_table_top_objects_rest_on_a_face_and_targets_keep_the_visibility_range(
     models.mkdir()
     for i, ext in enumerate([(40.0, 80.0, 160.0), (60.0, 90.0, 120.0), (50.0, 50.0, 140.0)], start=1):
         box = trimesh.creation.box(extents=ext)
-        bio.write_model_ply(models / f"obj_{i:06d}.ply", np.asarray(box.vertices), np.asarray(box.faces))
+        write_model_ply(models / f"obj_{i:06d}.ply", np.asarray(box.vertices), np.asarray(box.faces))
     out = tmp_path / "tt"
     generate_dataset(
         out,

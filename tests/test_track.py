@@ -12,7 +12,8 @@ import pytest
 from test_cli_register import KARG, R_GT, T_GT, H, K, W
 from test_pipeline import write_tiny_bop
 
-from posereg.bop import io
+from posereg.bop.images import read_mask, write_depth, write_mask
+from posereg.bop.models import write_model_ply
 from posereg.bop.types import ObjectModel
 from posereg.cli import main
 from posereg.geometry.render import DepthRenderer
@@ -136,9 +137,9 @@ def folder(tmp_path_factory, smooth) -> dict[str, Path]:
     """A sequence folder (depth/ in 0.1 mm units, mask/, the frames' numbers as names) and the model."""
     d = tmp_path_factory.mktemp("seq")
     for k, (depth, mask) in enumerate(smooth[:3]):
-        io.write_depth(d / "seq" / "depth" / f"{k:06d}.png", depth, 0.1)
-        io.write_mask(d / "seq" / "mask" / f"{k:06d}.png", mask)
-    io.write_model_ply(d / "obj_000001.ply", MODEL.vertices, MODEL.faces)
+        write_depth(d / "seq" / "depth" / f"{k:06d}.png", depth, 0.1)
+        write_mask(d / "seq" / "mask" / f"{k:06d}.png", mask)
+    write_model_ply(d / "obj_000001.ply", MODEL.vertices, MODEL.faces)
     return {"seq": d / "seq", "model": d / "obj_000001.ply"}
 
 
@@ -224,7 +225,7 @@ def test_track_a_folder_of_detections_takes_each_frame_s_best(folder, tmp_path):
     decoy = np.zeros((H, W), bool)
     decoy[10:60, 10:60] = True  # no depth there: tracked, it would lose the frame
     for k in range(3):
-        mask = io.read_mask(folder["seq"] / "mask" / f"{k:06d}.png")
+        mask = read_mask(folder["seq"] / "mask" / f"{k:06d}.png")
         dets = [
             {"scene_id": 0, "image_id": k, "category_id": 1, "score": s, "bbox": [0, 0, 1, 1]}
             | {"segmentation": rle_encode(m)}

@@ -11,7 +11,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from posereg.bop import io
+from posereg.bop.images import write_depth, write_mask
+from posereg.bop.models import write_model_ply
+from posereg.fsutil import write_json
 from posereg.geometry.render import DepthRenderer
 from posereg.geometry.transforms import euler_zyx
 
@@ -67,7 +69,7 @@ def _write_image(
     r = DepthRenderer(K, W, H)
     known = [(o, p) for o, p in objs if o in ms]
     depth, label = r.render([(ms[o].vertices, ms[o].faces) for o, _ in known], [p for _, p in known])
-    io.write_depth(scene / "depth" / f"{im_id:06d}.png", depth, depth_scale)
+    write_depth(scene / "depth" / f"{im_id:06d}.png", depth, depth_scale)
     gts, infos, j = [], [], 0
     for k, (o, (R, t)) in enumerate(objs):
         gts.append(_gt_entry(o, R, t))
@@ -79,8 +81,8 @@ def _write_image(
             mask = np.zeros((H, W), bool)
             mask[10:60, 10:60] = True
             visib = mask
-        io.write_mask(scene / "mask" / f"{im_id:06d}_{k:06d}.png", mask)
-        io.write_mask(scene / "mask_visib" / f"{im_id:06d}_{k:06d}.png", visib)
+        write_mask(scene / "mask" / f"{im_id:06d}_{k:06d}.png", mask)
+        write_mask(scene / "mask_visib" / f"{im_id:06d}_{k:06d}.png", visib)
         n_all, n_visib = int(mask.sum()), int(visib.sum())
         infos.append(
             {
@@ -100,18 +102,18 @@ def _write_scene(scene: Path, images: dict[int, list], depth_scale: float) -> No
     for im_id, objs in images.items():
         gt[str(im_id)], info[str(im_id)] = _write_image(scene, im_id, objs, depth_scale)
         cam[str(im_id)] = {"cam_K": K.ravel().tolist(), "depth_scale": depth_scale}
-    io.write_json(scene / "scene_gt.json", gt)
-    io.write_json(scene / "scene_gt_info.json", info)
-    io.write_json(scene / "scene_camera.json", cam)
+    write_json(scene / "scene_gt.json", gt)
+    write_json(scene / "scene_gt_info.json", info)
+    write_json(scene / "scene_camera.json", cam)
 
 
 def write_models(root: Path, obj_ids=(1, 2)) -> None:
     info = {}
     for o, m in meshes().items():
         if o in obj_ids:
-            io.write_model_ply(root / "models" / f"obj_{o:06d}.ply", m.vertices, m.faces)
+            write_model_ply(root / "models" / f"obj_{o:06d}.ply", m.vertices, m.faces)
             info[str(o)] = {"diameter": float(np.linalg.norm(m.extents))}
-    io.write_json(root / "models" / "models_info.json", info)
+    write_json(root / "models" / "models_info.json", info)
 
 
 def make_tiny_dataset(root: Path, splits=("train", "test")) -> Path:
@@ -130,7 +132,7 @@ def make_tiny_dataset(root: Path, splits=("train", "test")) -> Path:
             depth_scale=0.1,
         )
         (scene / "mask_visib" / "000003_000000.png").unlink()
-        io.write_mask(scene / "mask_visib" / "000003_000001.png", np.zeros((H, W), bool))
+        write_mask(scene / "mask_visib" / "000003_000001.png", np.zeros((H, W), bool))
     if "test" in splits:
         scene = root / "test" / "000000"
         _write_scene(
@@ -142,11 +144,11 @@ def make_tiny_dataset(root: Path, splits=("train", "test")) -> Path:
             },
             depth_scale=1.0,
         )
-        io.write_depth(scene / "depth" / "000001.png", np.zeros((H, W), np.float32))
-        io.write_mask(scene / "mask_visib" / "000002_000000.png", np.ones((H // 2, W // 2), bool))
+        write_depth(scene / "depth" / "000001.png", np.zeros((H, W), np.float32))
+        write_mask(scene / "mask_visib" / "000002_000000.png", np.ones((H // 2, W // 2), bool))
         off = np.zeros((H, W), bool)
         off[:20, :20] = True  # a corner with no depth
-        io.write_mask(scene / "mask_visib" / "000002_000001.png", off)
+        write_mask(scene / "mask_visib" / "000002_000001.png", off)
         targets = [
             (0, 0, 1, 2),
             (0, 1, 1, 1),
@@ -156,7 +158,7 @@ def make_tiny_dataset(root: Path, splits=("train", "test")) -> Path:
         ]  # obj 2 of im 0 not listed
         targets += [(0, 0, 7, 1)]  # no_gt
         targets += [(0, 5, 1, 1), (3, 0, 1, 1)]  # image_missing: an image and a scene that do not exist
-        io.write_json(
+        write_json(
             root / "test_targets_bop19.json",
             [{"scene_id": s, "im_id": i, "obj_id": o, "inst_count": n} for s, i, o, n in targets],
         )

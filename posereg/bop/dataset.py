@@ -10,6 +10,8 @@ from typing import TypeVar
 import numpy as np
 
 from posereg.bop import io
+from posereg.bop.images import read_depth
+from posereg.bop.models import read_model
 from posereg.bop.targets import TARGETS_FILES, TASKS, file_task, read_image_targets, targets_task
 from posereg.bop.types import Camera, GTInfo, GTPose, ImageTarget, ObjectModel, Target
 from posereg.errors import PoseregError, input_error
@@ -193,7 +195,7 @@ class BopDataset:
         info = self.models_info
         if eval and self.models_info_path is None and (d / "models_info.json").is_file():
             info = io.read_models_info(d / "models_info.json")
-        return io.read_model(d / f"obj_{obj_id:06d}.ply", obj_id, info.get(obj_id, self.models_info[obj_id]))
+        return read_model(d / f"obj_{obj_id:06d}.ply", obj_id, info.get(obj_id, self.models_info[obj_id]))
 
     @property
     def obj_ids(self) -> list[int]:
@@ -245,7 +247,7 @@ class BopDataset:
         return self.scene_dir(split, scene_id) / self.file_name(kind) / f"{im_id:06d}_{gt_index:06d}.png"
 
     def depth(self, split: str, scene_id: int, im_id: int, camera: Camera) -> np.ndarray:
-        return io.read_depth(self.image_path(split, scene_id, im_id, "depth"), camera.depth_scale)
+        return read_depth(self.image_path(split, scene_id, im_id, "depth"), camera.depth_scale)
 
     def has_depth(self, split: str) -> bool:
         d = self.split_dir(split)

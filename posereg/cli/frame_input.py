@@ -9,10 +9,12 @@ from pathlib import Path
 import numpy as np
 
 from posereg.bop import io
+from posereg.bop.images import read_depth_file
 from posereg.bop.types import Camera
 from posereg.errors import PoseregError, input_error
 from posereg.geometry.transforms import is_rotation, rotation_defect
 from posereg.settings import setting
+from posereg.units import MM_PER
 
 
 def parse_camera(
@@ -84,7 +86,7 @@ def read_frame(s: FrameSettings, depth: Path) -> tuple[Camera, str, np.ndarray, 
     K, camera, depth_scale = s.K, s.camera, s.depth_scale
     cam, cam_format = parse_camera(K, camera, depth_scale, s.undistorted)
     scale = depth_scale if depth_scale is not None else cam.depth_scale
-    depth_mm, depth_used, depth_how = io.read_depth_file(depth, scale, s.depth_units, depth_scale is not None)
+    depth_mm, depth_used, depth_how = read_depth_file(depth, scale, s.depth_units, depth_scale is not None)
     cam_where = "--K" if K is not None else split_camera(camera)[0]
     h, w = depth_mm.shape
     if (cam.width, cam.height) != (None, None) and (cam.width, cam.height) != (w, h):
@@ -130,8 +132,8 @@ def read_init(path: Path) -> np.ndarray:
         off, det = rotation_defect(R)
         raise input_error(path, f"R is not a rotation (|RᵀR − I| = {off:.3g}, det = {det:.3g})")
     units = d.get("pose_units", "mm")
-    if units not in io.MM_PER:
+    if units not in MM_PER:
         raise input_error(path, f"pose_units {units!r} is not mm, cm or m")
     T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t * io.MM_PER[units]
+    T[:3, :3], T[:3, 3] = R, t * MM_PER[units]
     return T

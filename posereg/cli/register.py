@@ -21,7 +21,7 @@ from pathlib import Path
 import typer
 
 from posereg import outputs
-from posereg.bop import io
+from posereg.bop.images import read_colour, read_mask
 from posereg.cli.app import app, check_seed, err_console
 from posereg.cli.frame_input import FrameSettings, check_options, read_frame, read_init, split_camera
 from posereg.cli.register_output import failure_line, frame_table, single_table, write_outputs
@@ -222,7 +222,7 @@ def register(
         if len(instances) != 1:
             raise input_error(init, f"--init holds one pose; the frame has {len(instances)} instances")
         instances[0] = dataclasses.replace(instances[0], init=read_init(init))
-    image = io.read_colour(rgb, depth_mm.shape) if rgb is not None else None  # (H, W, 3)
+    image = read_colour(rgb, depth_mm.shape) if rgb is not None else None  # (H, W, 3)
     meth = s.build()
     results = fr.register_frame(
         depth_mm,
@@ -366,7 +366,7 @@ def _single_mask(mask: Path, index: int | None, shape: tuple[int, int], model: P
         return MaskSpec(str(mask), mask_b, det.obj_id, det.score)
     if index is not None:
         raise input_error(mask, "--detection-index needs MASK to be a detections JSON")
-    mask_b = io.read_mask(mask, shape)  # (H, W) bool
+    mask_b = read_mask(mask, shape)  # (H, W) bool
     if not mask_b.any():
         raise input_error(mask, "mask is empty")
     return MaskSpec(str(mask), mask_b)

@@ -9,9 +9,10 @@ from typing import TYPE_CHECKING
 import numpy as np
 from rich.table import Table
 
-from posereg.bop import io
+from posereg.bop.models import write_model_ply
 from posereg.cli.app import console
 from posereg.fsutil import write_json
+from posereg.units import MM_PER
 
 if TYPE_CHECKING:
     from posereg.cli.register import RegisterSettings
@@ -31,7 +32,7 @@ def quaternion_wxyz(R: np.ndarray) -> np.ndarray:
 def pose_record(res, method: str, files: dict[str, str], pose_units: str = "mm") -> dict:
     """The JSON written by --out: pose (model→camera; t in ``pose_units``), BOP-style fields, score, matches,
     timings."""
-    t = np.asarray(res.t, np.float64).ravel() / io.MM_PER[pose_units]  # (3,)
+    t = np.asarray(res.t, np.float64).ravel() / MM_PER[pose_units]  # (3,)
     return {
         "method": method,
         "R": np.asarray(res.R).tolist(),
@@ -160,7 +161,7 @@ def single_table(method, model, depth, res, pose_units, colour_used, units, fram
     table = Table(title=f"{method}: {model.name} in {depth.name}", show_header=False)
     R = np.asarray(res.R)
     table.add_row("R", "\n".join(" ".join(f"{v:+.5f}" for v in row) for row in R))
-    t_out = np.asarray(res.t, np.float64).ravel() / io.MM_PER[pose_units]  # (3,) in --pose-units
+    t_out = np.asarray(res.t, np.float64).ravel() / MM_PER[pose_units]  # (3,) in --pose-units
     table.add_row(
         f"t ({pose_units})", " ".join(f"{v:.2f}" if pose_units == "mm" else f"{v:.5f}" for v in t_out)
     )
@@ -190,7 +191,7 @@ def frame_table(method, depth, results, pose_units, frame_units) -> None:
             table.add_row(str(i), _short(r.instance.source), obj, "-", f"[red]failed: {r.error}[/]", "-")
             continue
         res = r.result
-        t = np.asarray(res.t, np.float64).ravel() / io.MM_PER[pose_units]  # (3,)
+        t = np.asarray(res.t, np.float64).ravel() / MM_PER[pose_units]  # (3,)
         score = f"{res.score:.4f}" + ("" if res.reliable else f" [yellow]unreliable: {res.reason}[/]")
         ms = f"{1000 * sum(res.timings.values()):.1f}"
         table.add_row(str(i), _short(r.instance.source), obj, " ".join(f"{v:.2f}" for v in t), score, ms)
@@ -216,4 +217,4 @@ def write_debug_clouds(
     with atomic_write(folder / f"{prefix}target.ply", "wb") as f:
         f.write(trimesh.PointCloud(backproject(depth_mm, mask, K)).export(file_type="ply"))
     V = obj.vertices @ T[:3, :3].T + T[:3, 3]  # (V, 3) camera frame, mm
-    io.write_model_ply(folder / f"{prefix}model.ply", V, obj.faces)
+    write_model_ply(folder / f"{prefix}model.ply", V, obj.faces)

@@ -142,6 +142,7 @@ def _folder_sequence(frames, model, K, camera, undistorted, depth_units, depth_s
     import re
 
     from posereg.bop import io
+    from posereg.bop.models import read_model, resolve_mesh_units
     from posereg.geometry.plausibility import implausible
     from posereg.tracking import FrameSource, folder_frames, read_folder_frame
 
@@ -161,12 +162,12 @@ def _folder_sequence(frames, model, K, camera, undistorted, depth_units, depth_s
     first = read(files[0])
     h, w = first.depth_mm.shape
     io.check_K(cam.K, w, h, "--K" if K is not None else camera)
-    obj = io.read_model(model, obj_id)
+    obj = read_model(model, obj_id)
 
     def fits(diameter_mm: float) -> bool:
         return implausible(first.depth_mm, first.mask, cam.K, diameter_mm) is None
 
-    obj, _, _ = io.resolve_mesh_units(obj, mesh_units, fits)
+    obj, _, _ = resolve_mesh_units(obj, mesh_units, fits)
     reads = [("--model", model), ("--camera", None if camera is None else Path(split_camera(camera)[0]))]
     for f in files:
         reads += [("FRAMES", f.depth), ("FRAMES", f.mask), ("FRAMES", f.rgb)]

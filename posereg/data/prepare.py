@@ -23,6 +23,7 @@ import numpy as np
 
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import read_depth, read_mask
 from posereg.bop.types import Camera, GTInfo, GTPose, ObjectModel
 from posereg.bop.walk import Failure, SceneFiles
 from posereg.data.cache import PairCache
@@ -141,7 +142,7 @@ def _process_image(job: _ImageJob, params: CloudParams, seed: int) -> list[_Kept
         return Failure(job.scene_id, job.im_id, inst.obj_id, inst.gt_index, detail, kind=reason)
 
     try:
-        depth = io.read_depth(job.depth_path, job.camera.depth_scale)  # (H, W) mm
+        depth = read_depth(job.depth_path, job.camera.depth_scale)  # (H, W) mm
     except PoseregError as e:
         return [skip(inst, "bad_depth", str(e)) for inst in job.instances]
     out: list[_Kept | Failure] = []
@@ -150,7 +151,7 @@ def _process_image(job: _ImageJob, params: CloudParams, seed: int) -> list[_Kept
             out.append(skip(inst, "missing_mask", f"{inst.mask_path}: not found"))
             continue
         try:
-            mask = io.read_mask(inst.mask_path, shape=depth.shape)  # (H, W) bool
+            mask = read_mask(inst.mask_path, shape=depth.shape)  # (H, W) bool
         except PoseregError as e:
             out.append(skip(inst, "bad_mask", str(e)))
             continue

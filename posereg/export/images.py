@@ -13,6 +13,7 @@ import numpy as np
 from posereg.bop import io
 from posereg.bop.dataset import BopDataset
 from posereg.bop.detections import DetectionIndex, detection_mask
+from posereg.bop.images import read_colour, read_image, read_mask
 from posereg.bop.types import ObjectModel, Target
 from posereg.bop.walk import Failure, SceneFiles, pick_instances
 from posereg.errors import PoseregError, input_error
@@ -88,7 +89,7 @@ def masks_of(
         return [
             (
                 Instance(sid, im, obj, gi, rank),
-                lambda gi=gi: io.read_mask(dataset.mask_path(split, sid, im, gi), shape),
+                lambda gi=gi: read_mask(dataset.mask_path(split, sid, im, gi), shape),
             )
             for rank, gi in enumerate(picked)
         ], None
@@ -129,7 +130,7 @@ def prepare_image(
         io.check_K(cam.K, depth.shape[1], depth.shape[0], f"scene {sid} image {im} cam_K")
         infos = (files.gt_info(sid) or {}).get(im)
         rgb_path = dataset.colour_path(split, sid, im) if opts.colour else None
-        rgb = None if rgb_path is None else io.read_colour(rgb_path, depth.shape)  # (H, W, 3)
+        rgb = None if rgb_path is None else read_colour(rgb_path, depth.shape)  # (H, W, 3)
     except PoseregError as e:
         depth_path = dataset.image_path(split, sid, im, "depth")
         missing = None if depth_path.is_file() else str(depth_path)
@@ -185,7 +186,7 @@ def check_colour(dataset: BopDataset, split: str, targets: list[Target]) -> None
         rgb_path = dataset.colour_path(split, t.scene_id, t.im_id)
         depth_path = dataset.image_path(split, t.scene_id, t.im_id, "depth")
         if rgb_path is not None and depth_path.is_file():
-            io.read_colour(rgb_path, io.read_image(depth_path).shape[:2])
+            read_colour(rgb_path, read_image(depth_path).shape[:2])
 
 
 def check_detections(index: DetectionIndex, files: SceneFiles) -> None:

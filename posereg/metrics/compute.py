@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from posereg.bop import io
 from posereg.bop.dataset import BopDataset
+from posereg.bop.images import read_depth
 from posereg.metrics import pose_errors as E
 from posereg.metrics.protocol import VSD_TAUS
 from posereg.metrics.rendering import ModelRaycaster
@@ -132,7 +132,7 @@ def image_errors(job: ImageJob, store: ModelStore, metrics: tuple[str, ...], del
     """Errors of every group of one image (see :func:`group_errors`)."""
     depth = None
     if "vsd" in metrics and job.depth_path is not None:
-        depth = io.read_depth(job.depth_path, job.depth_scale)
+        depth = read_depth(job.depth_path, job.depth_scale)
         if depth.shape != (job.height, job.width):
             job.height, job.width = depth.shape
     return [group_errors(job, g, store, metrics, delta, depth) for g in job.groups]

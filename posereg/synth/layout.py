@@ -16,6 +16,8 @@ import cv2
 import numpy as np
 
 from posereg.bop import io
+from posereg.bop.images import write_depth, write_mask
+from posereg.bop.models import write_model_ply
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.fsutil import atomic_write, write_json
@@ -61,11 +63,11 @@ def write_image(
         return scene_dir / io.sensor_name(folder, sensor) / name
 
     write_rgb(at("rgb", f"{im_id:06d}.png"), image.rgb)
-    io.write_depth(at("depth", f"{im_id:06d}.png"), image.depth, DEPTH_SCALE)
+    write_depth(at("depth", f"{im_id:06d}.png"), image.depth, DEPTH_SCALE)
     gts, infos = [], []
     for g, inst in enumerate(image.instances):
-        io.write_mask(at("mask", f"{im_id:06d}_{g:06d}.png"), inst.mask)
-        io.write_mask(at("mask_visib", f"{im_id:06d}_{g:06d}.png"), inst.shown)
+        write_mask(at("mask", f"{im_id:06d}_{g:06d}.png"), inst.mask)
+        write_mask(at("mask_visib", f"{im_id:06d}_{g:06d}.png"), inst.shown)
         gts.append(
             {
                 "cam_R_m2c": [float(v) for v in inst.R.ravel()],
@@ -126,9 +128,9 @@ def write_models(root: Path, models: Sequence[ObjectModel], models_dir: Path | N
         for m in models:
             dst = root / sub / f"obj_{m.obj_id:06d}.ply"
             if src_dir is None and m.painted is not None:
-                io.write_model_ply(dst, m.painted.vertices, m.painted.faces, m.painted.colours)
+                write_model_ply(dst, m.painted.vertices, m.painted.faces, m.painted.colours)
             elif src_dir is None:
-                io.write_model_ply(dst, m.vertices, m.faces)
+                write_model_ply(dst, m.vertices, m.faces)
             else:
                 src = src_dir / dst.name if (src_dir / dst.name).is_file() else models_dir / dst.name
                 copy_file(src, dst)

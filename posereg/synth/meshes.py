@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from posereg.bop import io
+from posereg.bop.models import read_model
 from posereg.bop.types import ObjectModel
 from posereg.errors import input_error
 from posereg.geometry.transforms import diameter_of
@@ -51,7 +52,8 @@ def _model_files(d: Path) -> dict[int, Path]:
 
 def load_models(models_dir: str | Path) -> list[ObjectModel]:
     """Models of a BOP ``models/`` folder with their models_info entries (computed if absent) and their
-    colour (:func:`posereg.bop.io.read_model`: vertex colours or a texture; None where a file has neither)."""
+    colour (:func:`posereg.bop.models.read_model`: vertex colours or a texture; None where a file has
+    neither)."""
     models_dir = Path(models_dir)
     if not models_dir.is_dir():
         raise input_error(models_dir, "models folder not found")
@@ -63,7 +65,7 @@ def load_models(models_dir: str | Path) -> list[ObjectModel]:
     parsed = io.read_models_info(info_path) if raw is not None else {}
     models = []
     for obj_id, p in files.items():
-        m = io.read_model(p, obj_id, parsed.get(obj_id))
+        m = read_model(p, obj_id, parsed.get(obj_id))
         info = raw.get(str(obj_id)) if raw is not None else None
         info = info or models_info_entry(m.vertices)
         models.append(
