@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import shutil
 from collections import Counter
+from csv import DictReader
 from pathlib import Path
 
 import numpy as np
@@ -20,8 +21,10 @@ from posereg.bop.types import Estimate
 from posereg.cli import main
 from posereg.export import ORACLE, export_dataset, sidecar_path
 from posereg.fsutil import write_json
+from posereg.metrics.compute import local_store
 from posereg.metrics.detection import map_difference, max_estimates_per_image
 from posereg.metrics.detection_eval import detection_scores
+from posereg.metrics.inputs import data_lines
 
 KEYS = ("bop24_mAP_mssd", "bop24_mAP_mspd", "bop24_mAP_mssd_mm", "bop24_mAP", "bop25_mAP", "bop25_mAP_mm")
 SCENE_FILES = ("scene_camera.json", "scene_gt.json", "scene_gt_info.json", "depth", "mask_visib")
@@ -196,6 +199,32 @@ def test_per_sensor_split_end_to_end(root, oracle_csv, tmp_path):
     scores = json.loads((ev_dir / "scores.json").read_text())["scores"]
     expected = detection_scores(oracle_csv, BopDataset(root, "tiny")).summary()
     assert {k: scores[k] for k in KEYS} == {k: expected[k] for k in KEYS}
+
+
+def test_errors_csv_holds_each_scored_estimates_error_to_every_instance_of_its_object(root, tmp_path):
+    made = tmp_path / "made_tiny-test.csv"
+    _made_results(root, made)  # poses 0 mm, 5 mm and 1 m off each instance: MSSD is that offset
+    assert main(["evaluate", str(made), "--root", str(root), "--out", str(tmp_path / "ev")]) == 0
+    with open(tmp_path / "ev" / "errors.csv", newline="") as f:
+        rows = list(DictReader(f))
+    ests, lines = read_results(made), data_lines(made)
+    ds = BopDataset(root, "tiny")
+    gts, store = ds.scene_gt("test", 0), local_store(ds)
+    assert {np.linalg.norm(e.t - g.t) > store.get(g.obj_id).diameter for e in ests for g in gts[e.im_id]} == {
+        True,
+        False,
+    }  # both kinds of pair are checked
+    per = Counter((e.im_id, e.obj_id) for e in ests)
+    n_gt = Counter((im, g.obj_id) for im, gs in gts.items() for g in gs)
+    assert len(rows) == sum(n * n_gt[k] for k, n in per.items())  # every pair, once
+    assert len({(r["est_row"], r["gt_id"]) for r in rows}) == len(rows)
+    for r in rows:
+        est, gt = ests[lines.index(int(r["est_row"]))], gts[int(r["im_id"])][int(r["gt_id"])]
+        assert est.obj_id == gt.obj_id == int(r["obj_id"]) and float(r["score"]) == pytest.approx(est.score)
+        off = np.linalg.norm(est.t - gt.t)  # as the toolkit: inf where the bounding spheres do not overlap
+        want = off if off < store.get(gt.obj_id).diameter else np.inf
+        assert float(r["mssd_mm"]) == pytest.approx(want, abs=1e-3)
+        assert (float(r["mspd_px"]) < 1e-3) == bool(np.allclose(est.t, gt.t))
 
 
 def test_a_metrics_subset_on_the_detection_task_is_refused(root, oracle_csv, tmp_path, capsys):

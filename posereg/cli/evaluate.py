@@ -261,11 +261,17 @@ def _evaluate_detection(
     per_object: bool,
 ) -> None:
     """``evaluate`` on a 6D detection task: the toolkit's mAPs per results file, printed and written to
-    scores.json (one folder per file when there are several)."""
+    scores.json, with every scored estimate's errors in errors.csv (one folder per file when there are
+    several)."""
     from posereg.export import recorded_run
     from posereg.fsutil import write_json
     from posereg.metrics.detection_eval import detection_scores
-    from posereg.metrics.detection_report import detection_dict, detection_object_table, detection_table
+    from posereg.metrics.detection_report import (
+        detection_dict,
+        detection_object_table,
+        detection_table,
+        write_detection_errors_csv,
+    )
 
     split = split or ds.preset.test_split
     names = method_names([p.stem.split("_")[0] for p in results], results)
@@ -292,7 +298,8 @@ def _evaluate_detection(
             d = out if len(rows) == 1 else out / folder
             found = detection_dict(name, ev, ds.name, split, recorded_run(path), differences.get(name))
             write_json(d / "scores.json", found)
-        console.print(f"wrote scores.json to {out}", highlight=False)
+            write_detection_errors_csv(d / "errors.csv", ev)
+        console.print(f"wrote scores.json and errors.csv to {out}", highlight=False)
 
 
 def _map_differences(rows: list, draws: int, seed: int) -> dict[str, dict[str, Interval]]:

@@ -66,6 +66,7 @@ class DetectionGroup:
     diameter: float  # mm (models_eval)
     width: int  # image width, px (MSPD normalisation)
     est_rows: np.ndarray | None = None  # (E,) indices into the caller's estimate list
+    gt_ids: np.ndarray | None = None  # (G,) each instance's index in the image's scene_gt list
 
 
 def normalised_errors(g: DetectionGroup, metric: DetectionMetric) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from collections import defaultdict
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +28,7 @@ from posereg.metrics.detection import (
     detection_map,
     max_estimates_per_image,
 )
+from posereg.metrics.inputs import data_lines
 from posereg.metrics.protocol import VISIB_GT_MIN, vsd_delta
 
 TIME_TOL_S = 0.001  # the toolkit's check_consistent_timings: one image's rows may differ by this much
@@ -42,6 +43,8 @@ class DetectionEvaluation:
     n_estimates: int  # rows read
     n_kept: int  # rows within their image's top max_per_image
     n_scored: int  # kept rows in a target image with a GT instance of their object
+    groups: list[DetectionGroup] = field(default_factory=list, repr=False)  # their errors, for errors.csv
+    est_lines: list[int] | None = None  # results-CSV line of each estimate (None: given as a list)
 
     def summary(self) -> dict[str, float]:
         """The toolkit's scores_bop24.json keys."""
@@ -119,6 +122,7 @@ def _groups(
                         store.get(obj_id).diameter,  # models_eval's, as the toolkit normalises by
                         width,
                         np.array(rows, np.int64),
+                        np.array(gt_ids, np.int64),
                     )
                 )
                 job.groups.append(
@@ -161,4 +165,5 @@ def detection_scores(
         g.errors = e
     scores = detection_map(groups, visib_gt_min, draws=draws, seed=seed)
     n_scored = sum(len(g.est_scores) for g in groups)
-    return DetectionEvaluation(scores, seconds, len(ests), len(kept), n_scored)
+    lines = data_lines(source) if source is not None else None
+    return DetectionEvaluation(scores, seconds, len(ests), len(kept), n_scored, groups, lines)

@@ -1,13 +1,18 @@
-"""Outputs of a 6D detection evaluation: scores.json under the toolkit's keys and the terminal table."""
+"""Outputs of a 6D detection evaluation: scores.json under the toolkit's keys, errors.csv (every scored
+estimate's errors to every GT instance of its object) and the terminal table."""
 
 from __future__ import annotations
 
+import csv
+import io
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 
 import numpy as np
 from rich import box
 from rich.table import Table
 
+from posereg.fsutil import atomic_write
 from posereg.metrics.bootstrap import Interval
 from posereg.metrics.detection import DETECTION_METRICS
 from posereg.metrics.detection_eval import DetectionEvaluation
@@ -91,3 +96,49 @@ def detection_object_table(method: str, ev: DetectionEvaluation) -> Table:
         row = [f"{np.mean(aps[d.key]):.3f}" for d in DETECTION_METRICS]
         table.add_row(str(o), str(ev.map.n_gt_per_object[o]), *row)
     return table
+
+
+DETECTION_ERRORS_HEADER = (
+    "scene_id",
+    "im_id",
+    "obj_id",
+    "est_row",
+    "score",
+    "gt_id",
+    "visib_fract",
+    "mssd_mm",
+    "mspd_px",
+)
+
+
+def write_detection_errors_csv(path: str | Path, ev: DetectionEvaluation) -> None:
+    """One row per (scored estimate, GT instance of its object in its image), estimates by descending score
+    within each image and object, as they are matched: est_row is the estimate's results-CSV line (list
+    input: its index), gt_id the instance's index in scene_gt.json; MSSD in mm (inf where the model's
+    bounding spheres at the two poses do not overlap, as the toolkit skips them), MSPD in px."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(DETECTION_ERRORS_HEADER)
+    for g in ev.groups:
+        n_est, n_gt = len(g.est_scores), len(g.gt_visib)
+        mssd = np.asarray(g.errors["mssd"], np.float64).reshape(n_est, n_gt)  # (E, G)
+        mspd = np.asarray(g.errors["mspd"], np.float64).reshape(n_est, n_gt)  # (E, G)
+        for e in range(n_est):
+            row = int(g.est_rows[e])
+            line = ev.est_lines[row] if ev.est_lines is not None else row
+            for k in range(n_gt):
+                w.writerow(
+                    [
+                        g.scene_id,
+                        g.im_id,
+                        g.obj_id,
+                        line,
+                        f"{g.est_scores[e]:.6g}",
+                        int(g.gt_ids[k]),
+                        f"{g.gt_visib[k]:.4f}",
+                        f"{mssd[e, k]:.6f}",
+                        f"{mspd[e, k]:.6f}",
+                    ]
+                )
+    with atomic_write(path) as f:
+        f.write(buf.getvalue())
