@@ -1,8 +1,9 @@
 """FPFH + RANSAC global registration (Open3D), the classical baseline that needs no init.
 
 Runs scene → model on FPFH correspondences and inverts (see :mod:`posereg.methods.icp`). Open3D's
-RANSAC draws from its global generator: it is re-seeded before every call so a result depends only
-on the inputs and ``seed``.
+RANSAC draws from its global generator, re-seeded before every call; its parallel threads share that
+generator, so a result depends only on the inputs and ``seed`` when Open3D runs one thread
+(``OMP_NUM_THREADS=1``; Open3D issue #7475): at two, a few poses in a hundred differ between runs.
 """
 
 from __future__ import annotations
