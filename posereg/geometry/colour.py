@@ -141,6 +141,27 @@ def chromaticity(rgb: np.ndarray) -> np.ndarray:
     return rgb / (rgb.sum(-1, keepdims=True) + CHROMA_EPS)
 
 
+LUMA_EPS = 0.02  # added to the luminance before its log: near-black pixels vary by sensor noise alone
+
+
+def log_luminance(rgb: np.ndarray) -> np.ndarray:
+    """RGB (..., 3) in [0, 1] → log(mean of the channels + LUMA_EPS) (..., 1).
+
+    Shading and exposure scale luminance, which a log makes an offset that a per-channel correlation
+    cancels where it is even across the object; what varies is albedo contrast (a black cap on a white
+    body), the print that chromaticity drops on an achromatic object.
+    """
+    rgb = np.asarray(rgb)
+    return np.log(rgb.mean(-1, keepdims=True) + LUMA_EPS)
+
+
+def print_spread(colours: np.ndarray) -> tuple[float, float]:
+    """How much print a model's sample colours (S, 3) in [0, 1] carry: the std over the samples of their
+    chromaticity (mean of the channels) and of their log luminance."""
+    c = np.asarray(colours, np.float64)
+    return float(chromaticity(c).std(0).mean()), float(log_luminance(c).std())
+
+
 def colour_correlation(
     model: np.ndarray, image: np.ndarray, weights: np.ndarray, std_floor: float = 0.1
 ) -> np.ndarray:

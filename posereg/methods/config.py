@@ -42,6 +42,14 @@ class VerifyConfig:
     colour_turn_margin: float = 0.1  # a turn must beat its pick by this in colour correlation
     colour_axis_step_deg: float = 30.0  # turns about a continuous axis tried in this step …
     colour_sweep_deg: tuple[float, ...] = (10.0, 5.0, 2.5)  # … then the pick turned by ± each, in order
+    # a model whose chromaticity varies less than this (std over its samples, mean of the channels) has no
+    # print in hue to match: no colour term (one-colour objects: a turn picked on noise)
+    colour_min_chroma_std: float = 0.03
+    # a model with less chromaticity std than this but log luminance varying by colour_luma_min_std (std over
+    # its samples) is matched in log luminance instead (black on white: a print chromaticity drops)
+    colour_luma_max_chroma_std: float = 0.055
+    colour_luma_min_std: float = 0.9
+    colour_luma_std_floor: float = 0.1  # colour_std_floor of the luminance match
     # fine stage: the picks on every scene point
     fine_scale: float = 1.0  # × max_distance_mm: the picks' batched point-to-plane alignment
     fine_iterations: int = 10  # its steps (at most)

@@ -20,10 +20,11 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
+from posereg import diskcache
 from posereg.bop.types import ObjectModel
 from posereg.errors import PoseregError
 from posereg.geometry.clouds import CloudParams
-from posereg.geometry.colour import colours_at
+from posereg.geometry.colour import SurfaceColour, colours_at, print_spread
 from posereg.geometry.surface import (
     SurfaceCache,
     SurfaceDistance,
@@ -76,6 +77,8 @@ class Verified(RegistrationMethod):
         silhouette = SurfaceParams(n_samples=config.silhouette_samples, voxel_rel=config.silhouette_voxel_rel)
         self.silhouette_surfaces = SurfaceCache(silhouette)  # samples with normals, projected into the view
         self._sample_colours: dict[tuple, np.ndarray] = {}  # (S, 3) colours of those samples, per model
+        self._digests: dict[int, tuple[SurfaceColour, str]] = {}  # id → (the colour, its digest)
+        self._print_spread: dict[tuple, tuple[float, float]] = {}  # (chroma std, log-luminance std)
         self._model_turns: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per model: turns, axes
         self.name = f"{method.name}+icp" + ("-plane" if no_view_icp == "plane" else "")
         self.confidence = confidence if confidence is not None else Confidence.shipped()
@@ -212,11 +215,39 @@ class Verified(RegistrationMethod):
             return None
         if sil is None or samples is None:
             return None
-        key = (*model_key(model), model.colour.digest())
+        key = (*model_key(model), self._digest(model.colour))
         if key not in self._sample_colours:
-            self._sample_colours[key] = colours_at(model.vertices, model.faces, model.colour, samples[0])
-        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, cfg.colour_std_floor)
+            colours = self._stored_colours(model, samples[0], key[-1])
+            self._sample_colours[key] = colours
+            self._print_spread[key] = print_spread(colours)
+        chroma_std, luma_std = self._print_spread[key]
+        luminance = chroma_std < cfg.colour_luma_max_chroma_std and luma_std >= cfg.colour_luma_min_std
+        if not luminance and chroma_std < cfg.colour_min_chroma_std:  # no print in hue nor luminance
+            return None
+        floor = cfg.colour_luma_std_floor if luminance else cfg.colour_std_floor
+        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, floor, luminance)
         return match, self._sample_colours[key]
+
+    def _digest(self, colour: SurfaceColour) -> str:
+        """``colour.digest()`` once per colour object (it hashes every corner colour or texel)."""
+        held = self._digests.get(id(colour))
+        if held is None or held[0] is not colour:
+            held = self._digests[id(colour)] = (colour, colour.digest())
+        return held[1]
+
+    def _stored_colours(self, model: ObjectModel, points: np.ndarray, digest: str) -> np.ndarray:
+        """The model's colours (S, 3) at its silhouette samples ``points`` (S, 3), kept on disk per mesh and
+        colour (each export builds its method afresh: the lookup was what a model's first instance paid)."""
+        assert model.colour is not None
+        p = self.silhouette_surfaces.params
+        spec = ("sample-colours", digest, p.n_samples, p.seed, float(p.voxel_rel), len(points))
+        mesh = diskcache.mesh_hash(model.vertices, model.faces)
+        stored = diskcache.load("colours", mesh, spec, {"colours": (len(points), 3)})
+        if stored is not None:
+            return stored["colours"].astype(np.float64)
+        colours = colours_at(model.vertices, model.faces, model.colour, points)  # (S, 3)
+        diskcache.save("colours", mesh, spec, {"colours": colours})
+        return colours
 
     def _turned(
         self,
@@ -263,11 +294,15 @@ class Verified(RegistrationMethod):
     ) -> np.ndarray:
         """The pose ``T`` turned about each continuous axis of the model by ± each of the config's sweep
         steps in turn, whichever ranks best (the turns leave the depth fit as it is; the colour moves)."""
+        at = None  # the cost of T as it is, kept while T stays
         for row in self._turns(model, self._silhouette_samples(model)[0])[1]:
             for step in self.config.colour_sweep_deg:
-                cands = np.stack([T, T @ about(row[:3], row[3:], np.radians(step))])
-                cands = np.concatenate([cands, (T @ about(row[:3], row[3:], -np.radians(step)))[None]])
-                T = cands[int(np.argmin(cost(points, cands)))]  # ties: the pose as it was
+                rad = np.radians(step)
+                turned = np.stack([T @ about(row[:3], row[3:], d) for d in (rad, -rad)])  # (2, 4, 4)
+                at = cost(points, T[None]) if at is None else at  # (1,)
+                costs = np.concatenate([at, cost(points, turned)])  # (3,)
+                best = int(np.argmin(costs))  # ties: the pose as it was
+                T, at = (T, at) if best == 0 else (turned[best - 1], costs[best : best + 1])
         return T
 
     def _cost(
@@ -289,12 +324,14 @@ class Verified(RegistrationMethod):
 
         def cost(pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
             trunc = surface_fitness(fine, pts, poses, tau)[1] / tau  # (H,) in [0, 1]
-            cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses)
+            # with colour, the samples are projected once for the silhouette and the colour terms
+            seen = None if colour is None or sil.empty else sil.project(*samples, poses)
+            cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses, seen)
             if cfg.free_space_weight:
                 cost = cost + cfg.free_space_weight * sil.free_space(*samples, poses, cfg.free_space_inset_px)
             if colour is not None:
                 match, colours = colour
-                r = match.correlation(*samples, colours, poses)  # (H,) in [−1, 1]
+                r = match.correlation(*samples, colours, poses, seen)  # (H,) in [−1, 1]
                 cost = cost + cfg.colour_weight * (1.0 - r) / 2.0
             return cost
 

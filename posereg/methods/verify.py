@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posereg.geometry.colour import chromaticity, colour_correlation
+from posereg.geometry.colour import chromaticity, colour_correlation, log_luminance
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
@@ -144,12 +144,15 @@ class Silhouette:
         crop = (~mask[self.v0 : v1, self.u0 : u1]).astype(np.uint8)  # (h', w') 1 off the mask
         self.off = cv2.distanceTransform(crop, cv2.DIST_L2, 3)  # (h', w') px to the nearest mask pixel
 
-    def excess(self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    def excess(
+        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray, projected: tuple | None = None
+    ) -> np.ndarray:
         """Per pose (H, 4, 4): mean over the visible camera-facing samples (S, 3) with unit normals (S, 3)
-        (model frame) of min(distance off the mask / radius_px, 1), in [0, 1]; 1 if none is visible."""
+        (model frame) of min(distance off the mask / radius_px, 1), in [0, 1]; 1 if none is visible.
+        ``projected``: :meth:`project` of the same samples and poses, when the caller has it already."""
         if self.empty:
             return np.zeros(len(poses))
-        _, seen, off, _ = self.project(samples, normals, poses)
+        _, seen, off, _ = projected if projected is not None else self.project(samples, normals, poses)
         penalty = np.minimum(off / self.radius, 1.0)  # (H, S)
         n = seen.sum(1)  # (H,)
         return np.where(n > 0, (penalty * seen).sum(1) / np.maximum(n, 1), 1.0)
@@ -297,13 +300,21 @@ class ColourMatch:
     """
 
     def __init__(
-        self, silhouette: Silhouette, rgb: np.ndarray, blur_px: float, inset_px: float, std_floor: float
+        self,
+        silhouette: Silhouette,
+        rgb: np.ndarray,
+        blur_px: float,
+        inset_px: float,
+        std_floor: float,
+        luminance: bool = False,
     ):
         import cv2
 
         self.silhouette = silhouette
         self.inset_px = float(inset_px)
         self.std_floor = float(std_floor)
+        self.features = log_luminance if luminance else chromaticity  # what image and model are compared in
+        self._model: tuple[np.ndarray, np.ndarray] | None = None  # (colours, their features), the last
         if silhouette.empty:
             return
         g = int(np.ceil(4 * blur_px)) + 1  # the blur kernel's reach (OpenCV: 4σ): the crop grows by it
@@ -315,17 +326,26 @@ class ColourMatch:
         img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)
         img = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
         dv, du = silhouette.v0 - v0, silhouette.u0 - u0
-        self.image = chromaticity(img[dv : dv + ch, du : du + cw]).astype(np.float32)  # (h', w', 3) the crop
+        self.image = self.features(img[dv : dv + ch, du : du + cw]).astype(np.float32)  # (h', w', C) the crop
 
     def correlation(
-        self, samples: np.ndarray, normals: np.ndarray, colours: np.ndarray, poses: np.ndarray
+        self,
+        samples: np.ndarray,
+        normals: np.ndarray,
+        colours: np.ndarray,
+        poses: np.ndarray,
+        projected: tuple | None = None,
     ) -> np.ndarray:
         """Per pose (H, 4, 4): the colour correlation in [−1, 1] of the samples (S, 3) with unit normals
-        (S, 3) and colours (S, 3) in [0, 1] (model frame) that land well inside the mask; 0 with too few."""
+        (S, 3) and colours (S, 3) in [0, 1] (model frame) that land well inside the mask; 0 with too few.
+        ``projected``: the silhouette's :meth:`Silhouette.project` of the same samples and poses, if known."""
         sil = self.silhouette
         if sil.empty:
             return np.zeros(len(poses))
-        _, seen, off, (cu, cv) = sil.project(samples, normals, poses)  # (H, S) …
+        projected = projected if projected is not None else sil.project(samples, normals, poses)
+        _, seen, off, (cu, cv) = projected  # (H, S) …
         on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
-        image = self.image[cv, cu]  # (H, S, 3): on the mask, the crop pixel is exact
-        return colour_correlation(chromaticity(colours), image, on.astype(np.float64), self.std_floor)
+        image = self.image[cv, cu]  # (H, S, C): on the mask, the crop pixel is exact
+        if self._model is None or self._model[0] is not colours:  # the model's features once per colours
+            self._model = (colours, self.features(colours))
+        return colour_correlation(self._model[1], image, on.astype(np.float64), self.std_floor)
