@@ -122,7 +122,7 @@ class Verified(RegistrationMethod):
         colour = self._colour_match(model, view, sil, samples)
         if colour is not None and samples is not None and cfg.colour_min_view_correlation > -1.0:
             r = colour[0].correlation(*samples, colour[1], aligned)  # (H,)
-            colour = colour if r.max(initial=-1.0) >= cfg.colour_min_view_correlation else None
+            colour = colour if np.abs(r).max(initial=0.0) >= cfg.colour_min_view_correlation else None
         cost = self._cost(fine, sil, samples, colour)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         rank_pts = points[perm[: cfg.rank_points]]
