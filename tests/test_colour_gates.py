@@ -1,9 +1,8 @@
 """Where the +icp verification's colour term gives evidence and where it stays out (issue 32, session 21).
 
 A model without print in hue is matched in log luminance when its albedo has light and dark parts (a black
-cap on a white body), else not at all; a view where no candidate's colours correlate with the image is
-ranked on depth alone. Each gate's case is asserted with the gate on and off (CONTRIBUTING: a test of a
-term fails with its term off).
+cap on a white body), else not at all. Each gate's case is asserted with the gate on and off (CONTRIBUTING:
+a test of a term fails with its term off).
 """
 
 from __future__ import annotations
@@ -29,8 +28,9 @@ def _method(**config):
 
 
 def _black_cap(V: np.ndarray) -> np.ndarray:
-    """An achromatic print only luminance shows: the +x end black, the rest white."""
-    return np.where(V[:, :1] > 30.0, [0.04, 0.04, 0.04], [0.9, 0.9, 0.9])
+    """An achromatic print only luminance shows: the +x half dark grey, the other white (chromaticity std
+    ≈ 0.02, under the 0.03 floor; log-luminance std ≈ 1.0)."""
+    return np.where(V[:, :1] > 0.0, [0.1, 0.1, 0.1], [0.95, 0.95, 0.95])
 
 
 def test_log_luminance_and_print_spread_exact():
@@ -49,15 +49,20 @@ def test_luminance_turns_the_black_cap_back(luminance):
     model = _painted(_box(), _black_cap)
     n = len(model.faces)
     chroma, luma = print_spread(model.colour.at(np.arange(n), np.full((n, 3), 1 / 3)))  # at face centres
-    assert chroma < 0.055  # the default gate opens for it: no print in hue …
-    assert luma >= 0.9  # … but one in luminance
+    assert chroma < 0.03  # no print in hue: without the luminance match, no colour term at all …
+    assert luma >= 0.9  # … but the default luminance gate opens for it
     T = _pose(axis_angle(np.array([1.0, 0.3, 0.2]), 0.6))
     depth, mask, rgb = _render(model, T)
     flip = np.eye(4)
     flip[:3, :3] = axis_angle(np.array([0.0, 0.0, 1.0]), np.pi)
     method = _method() if luminance else _method(colour_luma_max_chroma_std=0.0)
+    view = View(depth, mask, K, rgb)
+    sil = Silhouette(view, method.config.max_distance_mm, method.config.silhouette_radius_px)
+    match = method._colour_match(model, view, sil, method._silhouette_samples(model))
+    if luminance:  # the image is compared in one channel, its log luminance
+        np.testing.assert_array_equal(match[0].image.shape[-1:], (1,))
     target = target_cloud(depth, mask, K, model.size, np.random.default_rng(0))
-    est = method.register(model, target, T @ flip, View(depth, mask, K, rgb)).transformation
+    est = method.register(model, target, T @ flip, view).transformation
     err = rotation_error_deg(est[:3, :3], T[:3, :3])
     if luminance:
         assert err < 2.0
@@ -79,24 +84,3 @@ def test_one_colour_model_has_no_colour_term(floor):
     sil = Silhouette(view, cfg.max_distance_mm, cfg.silhouette_radius_px)
     match = method._colour_match(model, view, sil, method._silhouette_samples(model))
     assert (match is None) == (floor > 0)
-
-
-@pytest.mark.parametrize("gate", [0.2, -1.0])
-def test_view_without_print_is_ranked_on_depth_alone(gate):
-    """The image shows another print than the model's (its colours do not correlate at any candidate): with
-    the view gate the colour evidence is 0 and the pose is the depth-only one, to the bit; without it the
-    term runs (break it: the gate dropped, the evidence is not 0)."""
-    model = _painted(_box(), lambda V: np.where(V[:, :1] > 0, [0.8, 0.15, 0.1], [0.1, 0.2, 0.8]))
-    other = _painted(_box(), lambda V: np.where(V[:, 1:2] > 0, [0.8, 0.15, 0.1], [0.1, 0.2, 0.8]))
-    T = _pose(axis_angle(np.array([1.0, 0.3, 0.2]), 0.6))
-    depth, mask, rgb = _render(other, T)
-    init = T.copy()
-    init[:3, 3] += [6.0, -4.0, 3.0]
-    target = target_cloud(depth, mask, K, model.size, np.random.default_rng(0))
-    res = _method(colour_min_view_correlation=gate).register(model, target, init, View(depth, mask, K, rgb))
-    alone = make_method("icp+icp", colour=False).register(model, target, init, View(depth, mask, K, rgb))
-    if gate > -1.0:
-        assert res.evidence["colour"] == 0.0
-        np.testing.assert_array_equal(res.transformation, alone.transformation)
-    else:
-        assert res.evidence["colour"] != 0.0

@@ -50,9 +50,6 @@ class VerifyConfig:
     colour_luma_max_chroma_std: float = 0.055
     colour_luma_min_std: float = 0.9
     colour_luma_std_floor: float = 0.1  # colour_std_floor of the luminance match
-    # a view where no coarse pose's colour correlation reaches this in size (a flipped print correlates
-    # negatively) has no print to match (the model's colours do not show in the image): depth alone ranks it
-    colour_min_view_correlation: float = 0.2
     # fine stage: the picks on every scene point
     fine_scale: float = 1.0  # × max_distance_mm: the picks' batched point-to-plane alignment
     fine_iterations: int = 10  # its steps (at most)

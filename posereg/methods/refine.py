@@ -120,9 +120,6 @@ class Verified(RegistrationMethod):
         sil = None if view is None else Silhouette(view, d, cfg.silhouette_radius_px)
         samples = self._silhouette_samples(model) if sil is not None else None
         colour = self._colour_match(model, view, sil, samples)
-        if colour is not None and samples is not None and cfg.colour_min_view_correlation > -1.0:
-            r = colour[0].correlation(*samples, colour[1], aligned)  # (H,)
-            colour = colour if np.abs(r).max(initial=0.0) >= cfg.colour_min_view_correlation else None
         cost = self._cost(fine, sil, samples, colour)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         rank_pts = points[perm[: cfg.rank_points]]

@@ -296,7 +296,7 @@ class ColourMatch:
     pixels off still matches its print), in :func:`~posereg.geometry.colour.chromaticity` (shading and
     exposure divide out) by :func:`~posereg.geometry.colour.colour_correlation` (a gain and offset per
     channel, the white balance, cancel); a channel the model's visible part varies less in than
-    ``std_floor`` weighs less (no print to match). Measurements: docs/EXPERIMENTS.md, session 18.
+    ``std_floor`` weighs less; ``luminance``: log luminance instead (an achromatic print). EXPERIMENTS 18, 21.
     """
 
     def __init__(
