@@ -279,7 +279,7 @@ def register_frame(
             r.error = str(e)
             continue
         r.timings = {"cloud": time.perf_counter() - t0}
-        r.colour = rgb is not None and inst.model.colour is not None and uses_colour(method)
+        r.colour = rgb is not None and inst.model.colour is not None and uses_colour(method, inst.model)
         todo.append((r, y, View(depth_mm, inst.mask, K, rgb if r.colour else None)))
     _register_all(method, todo)
     return out

@@ -122,8 +122,13 @@ def register_many(
     return out
 
 
-def uses_colour(method: RegistrationMethod) -> bool:
+def uses_colour(method: RegistrationMethod, model: ObjectModel | None = None) -> bool:
     """Whether ``method`` reads a view's colour image: a verification (``+icp``) that weighs colour, or a
-    method (an ``xyzrgb`` network) that reads colour itself."""
+    method (an ``xyzrgb`` network) that reads colour itself. With ``model``: for that model (the
+    verification leaves a model whose colours carry no print to depth)."""
+    if getattr(method, "reads_colour", False):
+        return True
     config = getattr(method, "config", None)
-    return float(getattr(config, "colour_weight", 0.0)) > 0.0 or bool(getattr(method, "reads_colour", False))
+    if float(getattr(config, "colour_weight", 0.0)) <= 0.0:
+        return False
+    return model is None or not hasattr(method, "matches_colour") or method.matches_colour(model)

@@ -290,6 +290,20 @@ def test_register_rgb_turns_the_flip_and_records_it(flipped_frame, tmp_path):
     assert depth_only["colour"] is False and depth_only["R"] == off["R"] and depth_only["t"] == off["t"]
 
 
+def test_register_records_no_colour_for_a_one_colour_model(flipped_frame, tmp_path, capsys):
+    f = dict(flipped_frame["files"])
+    mesh = trimesh.load(f["model"], process=False)
+    red = np.tile([200, 40, 40, 255], (len(mesh.vertices), 1))
+    mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=red)
+    f["model"] = tmp_path / "obj_000002.ply"
+    f["model"].write_bytes(mesh.export(file_type="ply"))
+    capsys.readouterr()
+    one = _cli_pose(f, tmp_path, "--rgb", f["rgb"])  # the image is given, but the model has no print
+    assert one["colour"] is False and "not used (depth only)" in capsys.readouterr().out
+    depth_only = _cli_pose(f, tmp_path)
+    assert (one["R"], one["t"]) == (depth_only["R"], depth_only["t"])  # what depth alone finds
+
+
 def test_register_refuses_an_rgb_of_another_size(flipped_frame, tmp_path, capsys):
     from posereg.cli import main
     from posereg.viz import write_png

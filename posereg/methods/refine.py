@@ -215,18 +215,35 @@ class Verified(RegistrationMethod):
             return None
         if sil is None or samples is None:
             return None
+        kind, colours = self._print(model, samples[0])
+        if kind is None:  # no print in hue nor luminance
+            return None
+        luminance = kind == "luminance"
+        floor = cfg.colour_luma_std_floor if luminance else cfg.colour_std_floor
+        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, floor, luminance)
+        return match, colours
+
+    def matches_colour(self, model: ObjectModel) -> bool:
+        """Whether the colour term runs for ``model`` (given an image): it weighs colour and the model's
+        colours carry a print, in hue or in luminance (a one-colour model is left to depth)."""
+        if self.config.colour_weight <= 0 or model.colour is None:
+            return False
+        return self._print(model, self._silhouette_samples(model)[0])[0] is not None
+
+    def _print(self, model: ObjectModel, points: np.ndarray) -> tuple[str | None, np.ndarray]:
+        """What the model's colours (S, 3) at its silhouette samples ``points`` (S, 3) are matched in:
+        "chromaticity", "luminance" (an achromatic print: black on white) or None (no print)."""
+        cfg = self.config
+        assert model.colour is not None
         key = (*model_key(model), self._digest(model.colour))
         if key not in self._sample_colours:
-            colours = self._stored_colours(model, samples[0], key[-1])
+            colours = self._stored_colours(model, points, key[-1])
             self._sample_colours[key] = colours
             self._print_spread[key] = print_spread(colours)
         chroma_std, luma_std = self._print_spread[key]
-        luminance = chroma_std < cfg.colour_luma_max_chroma_std and luma_std >= cfg.colour_luma_min_std
-        if not luminance and chroma_std < cfg.colour_min_chroma_std:  # no print in hue nor luminance
-            return None
-        floor = cfg.colour_luma_std_floor if luminance else cfg.colour_std_floor
-        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, floor, luminance)
-        return match, self._sample_colours[key]
+        if chroma_std < cfg.colour_luma_max_chroma_std and luma_std >= cfg.colour_luma_min_std:
+            return "luminance", self._sample_colours[key]
+        return (None if chroma_std < cfg.colour_min_chroma_std else "chromaticity"), self._sample_colours[key]
 
     def _digest(self, colour: SurfaceColour) -> str:
         """``colour.digest()`` once per colour object (it hashes every corner colour or texel)."""
