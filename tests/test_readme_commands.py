@@ -53,7 +53,8 @@ def test_the_groups_cover_every_readme_example_in_order():
 def readme_work(tmp_path_factory) -> Path:
     """The ``work/`` folder after the block's first line, run once for every group (and every parallel
     worker: the first to take the lock runs it, the others wait for its ``done`` file)."""
-    shared = tmp_path_factory.getbasetemp().parent / "readme-examples"  # common to pytest-xdist's workers
+    base = tmp_path_factory.getbasetemp()  # this run's; under pytest-xdist, a worker's, in the run's folder
+    shared = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "readme-examples"
     shared.mkdir(exist_ok=True)
     done = shared / "done"
     try:
@@ -64,13 +65,13 @@ def readme_work(tmp_path_factory) -> Path:
             assert time.monotonic() < deadline, "the worker running the README's first line did not finish"
             time.sleep(0.1)
     else:
-        cwd = os.getcwd()
+        cwd, rc = os.getcwd(), "raised"
         os.chdir(shared)
         try:
             rc = main(EXAMPLES[0])
-        finally:
+        finally:  # the waiting workers learn of a failure too
             os.chdir(cwd)
-        done.write_text(str(rc))
+            done.write_text(str(rc))
     assert done.read_text() == "0", f"the README's first line failed: posereg {shlex.join(EXAMPLES[0])}"
     return shared / "work"
 
