@@ -76,9 +76,9 @@ class Verified(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)  # every stage's correspondences and the ranking
         silhouette = SurfaceParams(n_samples=config.silhouette_samples, voxel_rel=config.silhouette_voxel_rel)
         self.silhouette_surfaces = SurfaceCache(silhouette)  # samples with normals, projected into the view
-        self._sample_colours: dict[tuple, np.ndarray] = {}  # (S, 3) colours of those samples, per model
+        # per model and colour: the (S, 3) colours of those samples, their chromaticity and log-luminance std
+        self._sample_colours: dict[tuple, tuple[np.ndarray, float, float]] = {}
         self._digests: dict[int, tuple[SurfaceColour, str]] = {}  # id → (the colour, its digest)
-        self._print_spread: dict[tuple, tuple[float, float]] = {}  # (chroma std, log-luminance std)
         self._model_turns: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # per model: turns, axes
         self.name = f"{method.name}+icp" + ("-plane" if no_view_icp == "plane" else "")
         self.confidence = confidence if confidence is not None else Confidence.shipped()
@@ -238,12 +238,11 @@ class Verified(RegistrationMethod):
         key = (*model_key(model), self._digest(model.colour))
         if key not in self._sample_colours:
             colours = self._stored_colours(model, points, key[-1])
-            self._sample_colours[key] = colours
-            self._print_spread[key] = print_spread(colours)
-        chroma_std, luma_std = self._print_spread[key]
+            self._sample_colours[key] = (colours, *print_spread(colours))
+        colours, chroma_std, luma_std = self._sample_colours[key]
         if chroma_std < cfg.colour_luma_max_chroma_std and luma_std >= cfg.colour_luma_min_std:
-            return "luminance", self._sample_colours[key]
-        return (None if chroma_std < cfg.colour_min_chroma_std else "chromaticity"), self._sample_colours[key]
+            return "luminance", colours
+        return (None if chroma_std < cfg.colour_min_chroma_std else "chromaticity"), colours
 
     def _digest(self, colour: SurfaceColour) -> str:
         """``colour.digest()`` once per colour object (it hashes every corner colour or texel)."""

@@ -313,7 +313,6 @@ class ColourMatch:
         self.silhouette = silhouette
         self.inset_px = float(inset_px)
         self.std_floor = float(std_floor)
-        self.luminance = bool(luminance)
         self.features = log_luminance if luminance else chromaticity  # what image and model are compared in
         self._model: tuple[np.ndarray, np.ndarray] | None = None  # (colours, their features), the last
         if silhouette.empty:
