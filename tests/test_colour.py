@@ -293,11 +293,14 @@ def test_register_rgb_turns_the_flip_and_records_it(flipped_frame, tmp_path):
 def test_register_records_no_colour_for_a_one_colour_model(flipped_frame, tmp_path, capsys):
     f = dict(flipped_frame["files"])
     mesh = trimesh.load(f["model"], process=False)
-    red = np.tile([200, 40, 40, 255], (len(mesh.vertices), 1))
+    # one red with a little noise: colour the model reads (an exactly uniform one reads as none), no print
+    noise = np.random.default_rng(0).integers(-4, 5, (len(mesh.vertices), 3))
+    red = np.c_[np.clip([200, 40, 40] + noise, 0, 255), np.full(len(mesh.vertices), 255)].astype(np.uint8)
     mesh.visual = trimesh.visual.ColorVisuals(mesh, vertex_colors=red)
     f["model"] = tmp_path / "obj_000002.ply"
     f["model"].write_bytes(mesh.export(file_type="ply"))
     capsys.readouterr()
+    assert read_model(f["model"], 2).colour is not None
     one = _cli_pose(f, tmp_path, "--rgb", f["rgb"])  # the image is given, but the model has no print
     assert one["colour"] is False and "not used (depth only)" in capsys.readouterr().out
     depth_only = _cli_pose(f, tmp_path)

@@ -90,3 +90,19 @@ def test_cli_shows_each_model_as_it_goes(tmp_path, capsys):
     assert main(["symmetries", str(d)]) == 0
     bar = next(ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("symmetries "))
     assert "2/2" in bar
+
+
+def test_the_first_look_at_a_few_samples_changes_no_verdict(monkeypatch):
+    """A candidate is first checked on a few samples (a lower bound of the largest distance): on a box
+    roughened to about half the tolerance, the symmetries found equal those of the check on every sample."""
+    from posereg.geometry import symmetry
+
+    box = trimesh.creation.box((50.0, 60.0, 70.0)).subdivide().subdivide()
+    rough = np.random.default_rng(2).uniform(-0.6, 0.6, box.vertices.shape)  # mm; the tolerance is ~2.1 mm
+    vertices, faces = np.asarray(box.vertices) + rough, np.asarray(box.faces)
+    probed = find_symmetries(vertices, faces)
+    monkeypatch.setattr(symmetry, "_PROBE", None)  # every sample from the start
+    full = find_symmetries(vertices, faces)
+    assert len(probed.discrete) == len(full.discrete) == 3  # the three flips survive the roughening
+    for a, b in zip(probed.discrete, full.discrete, strict=True):
+        np.testing.assert_array_equal(a, b)
