@@ -36,8 +36,16 @@ def _method(name: str, colour: bool, fields: dict):
 
     base = "icp+icp" if name == "icp24+icp" else name
     method = make_method(base, hypotheses=24, seed=0, colour=colour)
-    method.config = replace(method.config, **fields)
-    return method
+    # built again, not patched: the sample caches are sized by the config when the method is made
+    config = replace(method.config, **fields)
+    return type(method)(
+        method.method,
+        method.no_view_icp,
+        config,
+        method.surfaces.params,
+        method.candidates,
+        method.confidence,
+    )
 
 
 def record(set_name: str, name: str, work: Path) -> Path:

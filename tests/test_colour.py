@@ -194,16 +194,21 @@ def test_colour_picks_the_box_flip_depth_cannot(colour):
         assert err > 170.0
 
 
-def test_colour_turns_a_can_about_its_axis():
-    """A cylinder's turn about its axis leaves depth unchanged; the print's stripes set it to within a few
-    degrees (the 30° turns, then the ± sweep)."""
+def _striped_can() -> ObjectModel:
+    """A cylinder (z its axis) whose print varies all round it: only colour tells its turns apart."""
     can = trimesh.creation.cylinder(radius=40.0, height=120.0, sections=96).subdivide_to_size(6.0)
 
     def stripes(V: np.ndarray) -> np.ndarray:
         a = np.arctan2(V[:, 1], V[:, 0])
         return np.c_[0.5 + 0.4 * np.sin(a), 0.5 + 0.4 * np.cos(2 * a), 0.3 + 0.3 * (a > 1.0)]
 
-    model = _painted(can, stripes)
+    return _painted(can, stripes)
+
+
+def test_colour_turns_a_can_about_its_axis():
+    """A cylinder's turn about its axis leaves depth unchanged; the print's stripes set it to within a few
+    degrees (the 30° turns, then the ± sweep)."""
+    model = _striped_can()
     T = _pose(axis_angle(np.array([1.0, 0.0, 0.0]), 1.2), z=550.0)
     depth, mask, rgb = _render(model, T)
     turn = np.eye(4)
@@ -212,6 +217,23 @@ def test_colour_turns_a_can_about_its_axis():
     assert rotation_error_deg(est[:3, :3], T[:3, :3]) < 4.0
     depth_only = _register(model, depth, mask, rgb, T @ turn, False)
     assert rotation_error_deg(depth_only[:3, :3], T[:3, :3]) > 40.0
+
+
+def test_the_sweep_goes_all_round_the_axis():
+    """Started 150° round the can's axis with no turn let in (margin 9), the final sweep alone brings the pose
+    back: it tries every axis step before its ± steps (break it: the ± steps alone reach 17.5°)."""
+    from posereg.geometry.clouds import target_cloud
+
+    model = _striped_can()
+    T = _pose(axis_angle(np.array([1.0, 0.0, 0.0]), 1.2), z=550.0)
+    depth, mask, rgb = _render(model, T)
+    turn = np.eye(4)
+    turn[:3, :3] = axis_angle(np.array([0.0, 0.0, 1.0]), np.radians(150.0))
+    method = make_method("icp+icp", colour=True)
+    method.config = replace(method.config, colour_turn_margin=9.0)
+    target = target_cloud(depth, mask, K, model.size, np.random.default_rng(0))
+    est = method.register(model, target, T @ turn, View(depth, mask, K, rgb)).transformation
+    assert rotation_error_deg(est[:3, :3], T[:3, :3]) < 4.0
 
 
 def test_no_model_colour_leaves_the_depth_path_as_it_was():

@@ -58,9 +58,9 @@ def test_luminance_turns_the_black_cap_back(luminance):
     method = _method() if luminance else _method(colour_luma_max_chroma_std=0.0)
     view = View(depth, mask, K, rgb)
     sil = Silhouette(view, method.config.max_distance_mm, method.config.silhouette_radius_px)
-    match = method._colour_match(model, view, sil, method._silhouette_samples(model))
+    match = method._colour_match(model, view, sil)
     if luminance:  # the image is compared in one channel, its log luminance
-        np.testing.assert_array_equal(match[0].image.shape[-1:], (1,))
+        np.testing.assert_array_equal(match.image.shape[-1:], (1,))
     target = target_cloud(depth, mask, K, model.size, np.random.default_rng(0))
     est = method.register(model, target, T @ flip, view).transformation
     err = rotation_error_deg(est[:3, :3], T[:3, :3])
@@ -82,5 +82,5 @@ def test_one_colour_model_has_no_colour_term(floor):
     cfg = method.config
     view = View(depth, mask, K, rgb)
     sil = Silhouette(view, cfg.max_distance_mm, cfg.silhouette_radius_px)
-    match = method._colour_match(model, view, sil, method._silhouette_samples(model))
+    match = method._colour_match(model, view, sil)
     assert (match is None) == (floor > 0)

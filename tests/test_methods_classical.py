@@ -248,9 +248,12 @@ def test_refine_aligns_near_duplicate_candidates_once(drill, monkeypatch):
     flip = perturbed(axis_angle([0.0, 0.0, 1.0], np.pi) @ R, T_GT, 0.0, 0.0)
     starts = []
     real = refine.align_batch
-    monkeypatch.setattr(
-        refine, "align_batch", lambda s, n, p, st, *a: starts.append(len(st)) or real(s, n, p, st, *a)
-    )
+
+    def counted(s, n, p, st, *a, **k):
+        starts.append(len(st))
+        return real(s, n, p, st, *a, **k)
+
+    monkeypatch.setattr(refine, "align_batch", counted)
 
     class Ranked(FixedPose):
         def register(self, model, target, init=None, view=None):

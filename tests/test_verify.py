@@ -128,6 +128,40 @@ def test_align_batch_on_one_plane_fixes_the_offset_and_leaves_the_free_motions(s
         assert abs(z_turn) < 0.2
 
 
+def test_align_batch_leaves_the_turn_about_a_fixed_axis(square):
+    """An elliptic cylinder (5 % wider in x) started 20° turned about its axis, 5° tilted and 6 mm off: depth
+    turns it back (the ellipse shows); with that axis fixed the tilt and offset are recovered as before and
+    the turn stays 20° (break it: an unprojected step turns it back here too)."""
+    mesh = trimesh.creation.cylinder(radius=30.0, height=100.0, sections=128)
+    mesh.apply_scale([1.05, 1.0, 1.0])
+    cloud = surface_cloud(
+        ObjectModel(1, np.asarray(mesh.vertices), np.asarray(mesh.faces), 120.0), 1.0, 6000, 0
+    )
+    samples, normals = np.asarray(cloud.points), np.asarray(cloud.normals)
+    true = pose(axis_angle([1.0, 0.2, 0.0], 0.9), [20.0, -10.0, 600.0])
+    scene = samples[::3] @ true[:3, :3].T + true[:3, 3]  # (2000, 3) camera frame, every side seen
+    turned = pose(axis_angle([0.0, 0.0, 1.0], np.radians(20.0)), [0.0, 0.0, 0.0])
+    tilt = pose(axis_angle([1.0, 0.0, 0.0], np.radians(5.0)), [4.0, -3.0, 3.0])
+    start = (true @ tilt @ turned)[None]
+    surface = SurfaceDistance(samples)
+
+    def turn_and_tilt(T: np.ndarray) -> tuple[float, float]:
+        dR = true[:3, :3].T @ T[:3, :3]
+        tilt_deg = np.degrees(np.arccos(np.clip(dR[2, 2], -1.0, 1.0)))  # the axis's own error
+        return np.degrees(np.arctan2(dR[1, 0] - dR[0, 1], dR[0, 0] + dR[1, 1])), tilt_deg
+
+    free = align_batch(surface, normals, scene, start, (30.0, 10.0), 30)[0]
+    fixed = align_batch(surface, normals, scene, start, (30.0, 10.0), 30, fixed_axes=np.array([[0.0, 0, 1]]))[
+        0
+    ]
+    assert abs(turn_and_tilt(free)[0]) < 1.0 and turn_and_tilt(free)[1] < 0.5
+    turn, tilt_deg = turn_and_tilt(fixed)
+    assert abs(turn - 20.0) < 0.5 and tilt_deg < 0.5
+    # the axis's position is recovered too: the scene's centroid lands on the model's axis
+    c = to_model_frame(scene, fixed[None])[0].mean(0)
+    assert np.linalg.norm(c[:2] - samples[::3].mean(0)[:2]) < 0.5
+
+
 def test_align_batch_with_an_l1_floor_shrugs_off_far_pairs(square):
     """A tenth of the scene points float 15 mm above the face (inside the 20 mm gate: a neighbour's surface,
     mask-edge pixels): least squares lifts the pose by their mean share, 1.5 mm; reweighted as an L1 cost

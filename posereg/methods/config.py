@@ -34,9 +34,10 @@ class VerifyConfig:
     free_space_weight: float = 1.0  # the free-space term's weight (Silhouette.free_space; 1, 2, 4 tried)
     free_space_inset_px: float = 3.0  # only mask pixels this far inside its border count
     # colour (ColourMatch), when the view has an image and the model colours: 0 turns it off
-    colour_weight: float = 0.5  # weight of (1 − colour correlation) / 2 against the truncated mean distance
+    colour_weight: float = 1.0  # weight of (1 − colour correlation) / 2 against the truncated mean distance
     colour_blur_px: float = 1.5  # the image is blurred by this (Gaussian σ) before it is compared
     colour_inset_px: float = 1.0  # only mask pixels this far inside its border are compared
+    colour_samples: int = 8000  # model samples whose colours are compared (a print is finer than an outline)
     colour_std_floor: float = 0.1  # a model chromaticity channel varying less (std) weighs less: no print
     colour_turned: int = 1  # the best-ranked picks whose turns (methods/turns.py) are tried
     colour_turn_margin: float = 0.1  # a turn must beat its pick by this in colour correlation

@@ -8,9 +8,11 @@ on every scene point, the mask pulling the silhouette back (depth and mask as L1
 same ranking is the pose (no view: Open3D ICP at half the distance), scored by its fitness. Why: the right
 pose is often in an ICP basin of some hypothesis, not the first pick, so every hypothesis is aligned before
 any is chosen. With a colour image and a coloured model the ranking also weighs how well the model's colours
-match the image (:class:`~posereg.methods.verify.ColourMatch`), the best pick's turns that depth cannot tell
-apart (:mod:`posereg.methods.turns`) join the picks when their colour says so, and a pose with a continuous
-axis is swept about it; without either, every step is the depth-only one. Measurements: docs/EXPERIMENTS.md,
+match the image (:class:`~posereg.methods.verify.ColourMatch`, on samples denser than the silhouette's), the
+best pick's turns that depth cannot tell apart (:mod:`posereg.methods.turns`) join the picks when their
+colour says so, and about a continuous axis the alignment steps leave the turn alone (depth hardly constrains
+it, so its noise would set it) while the pose is swept all round the axis for the print to place; without
+either, every step is the depth-only one. Measurements: docs/EXPERIMENTS.md,
 "Design notes moved from the code" and session 18."""
 
 from __future__ import annotations
@@ -76,6 +78,8 @@ class Verified(RegistrationMethod):
         self.surfaces = SurfaceCache(surface)  # every stage's correspondences and the ranking
         silhouette = SurfaceParams(n_samples=config.silhouette_samples, voxel_rel=config.silhouette_voxel_rel)
         self.silhouette_surfaces = SurfaceCache(silhouette)  # samples with normals, projected into the view
+        colour = SurfaceParams(n_samples=config.colour_samples, voxel_rel=config.silhouette_voxel_rel)
+        self.colour_surfaces = SurfaceCache(colour)  # the denser samples whose colours are compared
         # per model and colour: the (S, 3) colours of those samples, their chromaticity and log-luminance std
         self._sample_colours: dict[tuple, tuple[np.ndarray, float, float]] = {}
         self._digests: dict[int, tuple[SurfaceColour, str]] = {}  # id → (the colour, its digest)
@@ -116,10 +120,14 @@ class Verified(RegistrationMethod):
         rng = np.random.default_rng(0)  # the subset depends on the cloud only
         perm = rng.permutation(len(points))
         sub = points[perm[: cfg.coarse_points]]  # (≤ coarse_points, 3)
-        aligned = align_batch(near, normals, sub, starts, coarse_mm, cfg.coarse_iterations, None, None, cfg)
         sil = None if view is None else Silhouette(view, d, cfg.silhouette_radius_px)
         samples = self._silhouette_samples(model) if sil is not None else None
-        colour = self._colour_match(model, view, sil, samples)
+        colour = self._colour_match(model, view, sil)
+        # with colour the print, not the depth's noise, turns the pose about a continuous axis
+        fixed = self._turns(model)[1][:, :3] if colour is not None else None  # (C, 3) or None
+        aligned = align_batch(
+            near, normals, sub, starts, coarse_mm, cfg.coarse_iterations, config=cfg, fixed_axes=fixed
+        )
         cost = self._cost(fine, sil, samples, colour)
         picks = [0]  # one start (RANSAC, FGR, ICP): nothing to rank
         rank_pts = points[perm[: cfg.rank_points]]
@@ -127,9 +135,9 @@ class Verified(RegistrationMethod):
             ranking = cost(rank_pts, aligned)  # (H,)
             order = np.argsort(ranking, kind="stable")  # ties: the better start
             picks = [order[i] for i in self._distinct(aligned[order], model)][: cfg.keep]
-        if colour is not None and samples is not None:  # the picks' turns that depth cannot tell apart
+        if colour is not None:  # the picks' turns that depth cannot tell apart
             aligned, picks = self._turned(
-                model, colour, samples, aligned, picks, near, normals, sub, cost, rank_pts
+                model, colour, aligned, picks, near, normals, sub, cost, rank_pts, fixed
             )
         pull, floor = None, None
         if sil is not None and samples is not None:  # the mask at the ranking cost's rate, both as L1 costs
@@ -137,7 +145,16 @@ class Verified(RegistrationMethod):
             floor = cfg.l1_floor
         fine_mm = (cfg.fine_distance_mm,)
         refined = align_batch(
-            fine, normals, points, aligned[picks], fine_mm, cfg.fine_iterations, pull, floor, cfg
+            fine,
+            normals,
+            points,
+            aligned[picks],
+            fine_mm,
+            cfg.fine_iterations,
+            pull,
+            floor,
+            cfg,
+            fixed_axes=fixed,
         )
         # ties keep the better-ranked pick
         costs = cost(points, refined)  # (K,)
@@ -172,7 +189,7 @@ class Verified(RegistrationMethod):
         fine: SurfaceDistance,
         sil: Silhouette | None,
         samples: tuple[np.ndarray, np.ndarray] | None,
-        colour: tuple[ColourMatch, np.ndarray] | None,
+        colour: ColourMatch | None,
         fitness: float,
     ) -> dict[str, float]:
         """What the data say of the final pose T (4, 4), each in [0, 1] or [−1, 1], for its confidence: the
@@ -185,7 +202,7 @@ class Verified(RegistrationMethod):
         out["distance"] /= cfg.rank_cap_mm
         out["silhouette"] = float(sil.excess(*samples, P)[0]) if sil is not None and samples else 0.0
         out["free_space"] = float(sil.free_space(*samples, P)[0]) if sil is not None and samples else 0.0
-        out["colour"] = float(colour[0].correlation(*samples, colour[1], P)[0]) if colour and samples else 0.0
+        out["colour"] = float(colour.correlation(P)[0]) if colour is not None else 0.0
         order = np.argsort(costs, kind="stable")
         rivals = [order[i] for i in self._distinct(refined[order], model)][1:]
         out["gap"] = float(min(costs[rivals[0]] - costs[order[0]], 1.0)) if rivals else 1.0
@@ -202,42 +219,43 @@ class Verified(RegistrationMethod):
         return np.asarray(cloud.points), np.asarray(cloud.normals)
 
     def _colour_match(
-        self,
-        model: ObjectModel,
-        view: View | None,
-        sil: Silhouette | None,
-        samples: tuple[np.ndarray, np.ndarray] | None,
-    ) -> tuple[ColourMatch, np.ndarray] | None:
-        """The colour term's image and the colours (S, 3) of the model's ``samples``, when the config weighs
-        colour, the view has an image and the model carries colour; else None (depth only)."""
+        self, model: ObjectModel, view: View | None, sil: Silhouette | None
+    ) -> ColourMatch | None:
+        """The colour term of ``model`` in ``view`` (its silhouette ``sil``), when the config weighs colour,
+        the view has an image and the model carries a print; else None (depth only)."""
         cfg = self.config
-        if cfg.colour_weight <= 0 or view is None or view.rgb is None or model.colour is None:
+        if cfg.colour_weight <= 0 or view is None or view.rgb is None or model.colour is None or sil is None:
             return None
-        if sil is None or samples is None:
-            return None
-        kind, colours = self._print(model, samples[0])
+        kind, colours = self._print(model)
         if kind is None:  # no print in hue nor luminance
             return None
         luminance = kind == "luminance"
         floor = cfg.colour_luma_std_floor if luminance else cfg.colour_std_floor
-        match = ColourMatch(sil, view.rgb, cfg.colour_blur_px, cfg.colour_inset_px, floor, luminance)
-        return match, colours
+        points, normals = self._colour_samples(model)
+        return ColourMatch(
+            sil, view.rgb, points, normals, colours, cfg.colour_blur_px, cfg.colour_inset_px, floor, luminance
+        )
 
     def matches_colour(self, model: ObjectModel) -> bool:
         """Whether the colour term runs for ``model`` (given an image): it weighs colour and the model's
         colours carry a print, in hue or in luminance (a one-colour model is left to depth)."""
         if self.config.colour_weight <= 0 or model.colour is None:
             return False
-        return self._print(model, self._silhouette_samples(model)[0])[0] is not None
+        return self._print(model)[0] is not None
 
-    def _print(self, model: ObjectModel, points: np.ndarray) -> tuple[str | None, np.ndarray]:
-        """What the model's colours (S, 3) at its silhouette samples ``points`` (S, 3) are matched in:
-        "chromaticity", "luminance" (an achromatic print: black on white) or None (no print)."""
+    def _colour_samples(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
+        """The model's samples (S, 3) and unit normals (S, 3) whose colours are compared with the image."""
+        cloud = self.colour_surfaces.get(model)
+        return np.asarray(cloud.points), np.asarray(cloud.normals)
+
+    def _print(self, model: ObjectModel) -> tuple[str | None, np.ndarray]:
+        """What the model's colours (S, 3) at its colour samples are matched in: "chromaticity",
+        "luminance" (an achromatic print: black on white) or None (no print); and those colours."""
         cfg = self.config
         assert model.colour is not None
         key = (*model_key(model), self._digest(model.colour))
         if key not in self._sample_colours:
-            colours = self._stored_colours(model, points, key[-1])
+            colours = self._stored_colours(model, self._colour_samples(model)[0], key[-1])
             self._sample_colours[key] = (colours, *print_spread(colours))
         colours, chroma_std, luma_std = self._sample_colours[key]
         if chroma_std < cfg.colour_luma_max_chroma_std and luma_std >= cfg.colour_luma_min_std:
@@ -252,10 +270,10 @@ class Verified(RegistrationMethod):
         return held[1]
 
     def _stored_colours(self, model: ObjectModel, points: np.ndarray, digest: str) -> np.ndarray:
-        """The model's colours (S, 3) at its silhouette samples ``points`` (S, 3), kept on disk per mesh and
+        """The model's colours (S, 3) at its colour samples ``points`` (S, 3), kept on disk per mesh and
         colour (each export builds its method afresh: the lookup was what a model's first instance paid)."""
         assert model.colour is not None
-        p = self.silhouette_surfaces.params
+        p = self.colour_surfaces.params
         spec = ("sample-colours", digest, p.n_samples, p.seed, float(p.voxel_rel), len(points))
         mesh = diskcache.mesh_hash(model.vertices, model.faces)
         stored = diskcache.load("colours", mesh, spec, {"colours": (len(points), 3)})
@@ -268,8 +286,7 @@ class Verified(RegistrationMethod):
     def _turned(
         self,
         model: ObjectModel,
-        colour: tuple[ColourMatch, np.ndarray],
-        samples: tuple[np.ndarray, np.ndarray],
+        colour: ColourMatch,
         aligned: np.ndarray,
         picks: list,
         near: SurfaceGrid,
@@ -277,30 +294,32 @@ class Verified(RegistrationMethod):
         sub: np.ndarray,
         cost: Callable,
         rank_pts: np.ndarray,
+        fixed: np.ndarray | None = None,
     ) -> tuple[np.ndarray, list]:
         """The coarse poses (H', 4, 4) and new picks once the best picks' turns are in: each turn (of
         ``colour_turned`` picks, :mod:`posereg.methods.turns`) kept only when its colour correlation beats
         the pick it turns by ``colour_turn_margin`` (a turn that only depth noise or a print repeated on both
         sides favours stays out), the kept aligned coarsely, then all ranked again."""
         cfg = self.config
-        match, colours = colour
-        turns, _ = self._turns(model, samples[0])  # (K, 4, 4) model frame
+        turns, _ = self._turns(model)  # (K, 4, 4) model frame
         src = aligned[picks[: cfg.colour_turned]]  # (n, 4, 4)
         turned = (src[:, None] @ turns[None]).reshape(-1, 4, 4)  # (n·K, 4, 4)
-        r_src = match.correlation(*samples, colours, src)  # (n,)
-        r_turned = match.correlation(*samples, colours, turned).reshape(len(src), len(turns))  # (n, K)
+        r_src = colour.correlation(src)  # (n,)
+        r_turned = colour.correlation(turned).reshape(len(src), len(turns))  # (n, K)
         better = (r_turned >= r_src[:, None] + cfg.colour_turn_margin).reshape(-1)  # (n·K,)
         if not better.any():
             return aligned, picks
-        kept = align_batch(near, normals, sub, turned[better], cfg.coarse_distances_mm, cfg.coarse_iterations)
+        coarse_mm, steps = cfg.coarse_distances_mm, cfg.coarse_iterations
+        kept = align_batch(near, normals, sub, turned[better], coarse_mm, steps, config=cfg, fixed_axes=fixed)
         pool = np.concatenate([aligned[picks], kept])  # (keep + kept turns, 4, 4)
         order = np.argsort(cost(rank_pts, pool), kind="stable")
         return pool, [order[i] for i in self._distinct(pool[order], model)][: cfg.keep]
 
-    def _turns(self, model: ObjectModel, samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _turns(self, model: ObjectModel) -> tuple[np.ndarray, np.ndarray]:
         """The model's turns (K, 4, 4) and continuous axes (C, 6) (:mod:`posereg.methods.turns`), once."""
         key = model_key(model)
         if key not in self._model_turns:
+            samples = self._silhouette_samples(model)[0]  # their principal axes
             turns = model_turns(model, samples, self.config.colour_axis_step_deg)
             self._model_turns[key] = (turns, continuous_axes(model))
         return self._model_turns[key]
@@ -308,11 +327,18 @@ class Verified(RegistrationMethod):
     def _sweep_axes(
         self, model: ObjectModel, T: np.ndarray, points: np.ndarray, cost: Callable
     ) -> np.ndarray:
-        """The pose ``T`` turned about each continuous axis of the model by ± each of the config's sweep
-        steps in turn, whichever ranks best (the turns leave the depth fit as it is; the colour moves)."""
+        """The pose ``T`` turned about each continuous axis of the model, whichever ranks best: first every
+        ``colour_axis_step_deg`` step about it (the print may sit anywhere around a can), then ± each of
+        the config's sweep steps in turn (the turns leave the depth fit as it is; the colour moves)."""
+        cfg = self.config
         at = None  # the cost of T as it is, kept while T stays
-        for row in self._turns(model, self._silhouette_samples(model)[0])[1]:
-            for step in self.config.colour_sweep_deg:
+        for row in self._turns(model)[1]:
+            steps = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.colour_axis_step_deg))  # (n,) T first
+            turned = np.stack([T @ about(row[:3], row[3:], d) for d in steps])  # (n, 4, 4)
+            costs = cost(points, turned)  # (n,)
+            best = int(np.argmin(costs))  # ties: the pose as it was
+            T, at = turned[best], costs[best : best + 1]
+            for step in cfg.colour_sweep_deg:
                 rad = np.radians(step)
                 turned = np.stack([T @ about(row[:3], row[3:], d) for d in (rad, -rad)])  # (2, 4, 4)
                 at = cost(points, T[None]) if at is None else at  # (1,)
@@ -326,13 +352,13 @@ class Verified(RegistrationMethod):
         fine: SurfaceDistance,
         sil: Silhouette | None,
         samples: tuple[np.ndarray, np.ndarray] | None,
-        colour: tuple[ColourMatch, np.ndarray] | None = None,
+        colour: ColourMatch | None = None,
     ) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
         """What candidates are ranked by (lower is better): the scene points' mean distance to the surface
         truncated at the config's rank_cap_mm, over that cap, plus silhouette_weight × the silhouette excess
         and free_space_weight × the free-space term of the model's ``samples`` (points, normals) when the
-        view is known, plus colour_weight × (1 − colour correlation) / 2 with ``colour`` (its match and the
-        samples' colours). The returned function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
+        view is known, plus colour_weight × (1 − colour correlation) / 2 with ``colour``. The returned
+        function maps scene points (P, 3) and poses (H, 4, 4) → (H,)."""
         cfg = self.config
         tau = cfg.rank_cap_mm
         if sil is None or samples is None:
@@ -340,15 +366,11 @@ class Verified(RegistrationMethod):
 
         def cost(pts: np.ndarray, poses: np.ndarray) -> np.ndarray:
             trunc = surface_fitness(fine, pts, poses, tau)[1] / tau  # (H,) in [0, 1]
-            # with colour, the samples are projected once for the silhouette and the colour terms
-            seen = None if colour is None or sil.empty else sil.project(*samples, poses)
-            cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses, seen)
+            cost = trunc + cfg.silhouette_weight * sil.excess(*samples, poses)
             if cfg.free_space_weight:
                 cost = cost + cfg.free_space_weight * sil.free_space(*samples, poses, cfg.free_space_inset_px)
             if colour is not None:
-                match, colours = colour
-                r = match.correlation(*samples, colours, poses, seen)  # (H,) in [−1, 1]
-                cost = cost + cfg.colour_weight * (1.0 - r) / 2.0
+                cost = cost + cfg.colour_weight * (1.0 - colour.correlation(poses)) / 2.0  # r in [−1, 1]
             return cost
 
         return cost

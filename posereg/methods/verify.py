@@ -48,6 +48,7 @@ def align_batch(
     pull: MaskPull | None = None,
     l1_floor: float | None = None,
     config: VerifyConfig = DEFAULT,
+    fixed_axes: np.ndarray | None = None,
 ) -> np.ndarray:
     """Point-to-plane ICP from every start at once; points (P, 3) camera frame, starts (H, 4, 4) → (H, 4, 4).
 
@@ -59,12 +60,20 @@ def align_batch(
     ``l1_floor`` (mm; px for the mask): a step weighs a pair 1 / max(|residual|, floor), IRLS for the sum of
     absolute distances (the ranking cost's shape), so a few far pairs no longer drag the pose. ``pull``
     (:class:`MaskPull`, needs the floor) also draws visible samples off the mask back on, weighed as ranked.
+    ``fixed_axes`` (C, 3): unit model-frame axes no step turns about (a continuous symmetry: the pairs hardly
+    constrain that turn, so each step would move it on noise; with colour the print places it instead).
     """
     if pull is not None and l1_floor is None:
         raise ValueError("the mask pull is weighed as an L1 cost: give l1_floor")
     poses = np.array(starts, np.float64)  # (H, 4, 4) model → camera
     points = np.asarray(points, np.float64)  # (P, 3) camera frame
-    eye = np.eye(6)
+    basis = np.eye(6)  # (6, F) the motions a step may make: all, or none about a fixed axis
+    if fixed_axes is not None and len(fixed_axes):
+        a = np.asarray(fixed_axes, np.float64).reshape(-1, 3)  # (C, 3)
+        free = np.linalg.svd(a)[2][len(a) :].T if len(a) < 3 else np.zeros((3, 0))  # (3, 3 − C) ω ⟂ each
+        basis = np.zeros((6, free.shape[1] + 3))
+        basis[:3, : free.shape[1]], basis[3:, free.shape[1] :] = free, np.eye(3)
+    eye = np.eye(basis.shape[1])
     for dist in distances_mm:
         for _ in range(iterations):
             q = to_model_frame(points, poses)  # (H, P, 3) model frame
@@ -84,8 +93,11 @@ def align_batch(
             if pull is not None and l1_floor is not None:
                 JtJ, Jtr = pull.normal_equations(poses, kept.sum(1), l1_floor)  # (H, 6, 6), (H, 6)
                 AtA, Atb = AtA + JtJ, Atb + Jtr
-            damp = config.step_damping * np.trace(AtA, axis1=1, axis2=2) / 6 + 1e-12  # (H,)
-            x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, 6) [ω, v]
+            if basis.shape[1] < 6:  # the step within the free motions: (H, F, F), (H, F)
+                AtA, Atb = basis.T @ AtA @ basis, Atb @ basis
+            damp = config.step_damping * np.trace(AtA, axis1=1, axis2=2) / len(eye) + 1e-12  # (H,)
+            x = np.linalg.solve(AtA + damp[:, None, None] * eye, Atb[..., None])[..., 0]  # (H, F)
+            x = x if basis.shape[1] == 6 else x @ basis.T  # (H, 6) [ω, v]
             x[~ok] = 0.0
             # q' = dR q + v with q = Rᵀ(p − t)  ⇒  R' = R dRᵀ, t' = t − R' v
             R = poses[:, :3, :3] @ rotvec_to_matrix(x[:, :3]).transpose(0, 2, 1)  # (H, 3, 3)
@@ -144,15 +156,12 @@ class Silhouette:
         crop = (~mask[self.v0 : v1, self.u0 : u1]).astype(np.uint8)  # (h', w') 1 off the mask
         self.off = cv2.distanceTransform(crop, cv2.DIST_L2, 3)  # (h', w') px to the nearest mask pixel
 
-    def excess(
-        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray, projected: tuple | None = None
-    ) -> np.ndarray:
+    def excess(self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray) -> np.ndarray:
         """Per pose (H, 4, 4): mean over the visible camera-facing samples (S, 3) with unit normals (S, 3)
-        (model frame) of min(distance off the mask / radius_px, 1), in [0, 1]; 1 if none is visible.
-        ``projected``: :meth:`project` of the same samples and poses, when the caller has it already."""
+        (model frame) of min(distance off the mask / radius_px, 1), in [0, 1]; 1 if none is visible."""
         if self.empty:
             return np.zeros(len(poses))
-        _, seen, off, _ = projected if projected is not None else self.project(samples, normals, poses)
+        _, seen, off, _ = self.project(samples, normals, poses)
         penalty = np.minimum(off / self.radius, 1.0)  # (H, S)
         n = seen.sum(1)  # (H,)
         return np.where(n > 0, (penalty * seen).sum(1) / np.maximum(n, 1), 1.0)
@@ -291,18 +300,27 @@ class ColourMatch:
     """How well a pose's visible model colours match the colour image inside the instance mask.
 
     Depth cannot tell a box from its 180° flip or a can from a turn about its axis; their prints can. Each
-    visible camera-facing sample that lands on the mask at least ``inset_px`` inside its border (colour and
-    depth edges disagree by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few
-    pixels off still matches its print), in :func:`~posereg.geometry.colour.chromaticity` (shading and
-    exposure divide out) by :func:`~posereg.geometry.colour.colour_correlation` (a gain and offset per
-    channel, the white balance, cancel); a channel the model's visible part varies less in than
-    ``std_floor`` weighs less; ``luminance``: log luminance instead (an achromatic print). EXPERIMENTS 18, 21.
+    of the model's ``samples`` (S, 3) with unit ``normals`` (S, 3) and ``colours`` (S, 3) in [0, 1] (model
+    frame; denser than the silhouette's: a print is finer than an outline) that faces the camera, is
+    visible and lands on the mask at least ``inset_px`` inside its border (colour and depth edges disagree
+    by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few pixels off still
+    matches its print), in :func:`~posereg.geometry.colour.chromaticity` (shading and exposure divide out)
+    by :func:`~posereg.geometry.colour.colour_correlation` (a gain and offset per channel, the white
+    balance, cancel); a channel the model's visible part varies less in than ``std_floor`` weighs less;
+    ``luminance``: log luminance instead (an achromatic print). EXPERIMENTS 18, 21, 22.
+
+    Example:
+        >>> match = ColourMatch(silhouette, rgb, points, normals, colours, 1.5, 1.0, 0.1)
+        >>> r = match.correlation(poses)  # (H,) in [−1, 1], higher where the print lines up
     """
 
     def __init__(
         self,
         silhouette: Silhouette,
         rgb: np.ndarray,
+        samples: np.ndarray,
+        normals: np.ndarray,
+        colours: np.ndarray,
         blur_px: float,
         inset_px: float,
         std_floor: float,
@@ -311,10 +329,11 @@ class ColourMatch:
         import cv2
 
         self.silhouette = silhouette
+        self.samples, self.normals = samples, normals  # (S, 3), (S, 3) model frame
         self.inset_px = float(inset_px)
         self.std_floor = float(std_floor)
-        self.features = log_luminance if luminance else chromaticity  # what image and model are compared in
-        self._model: tuple[np.ndarray, np.ndarray] | None = None  # (colours, their features), the last
+        features = log_luminance if luminance else chromaticity  # what image and model are compared in
+        self.model = features(colours)  # (S, C) the samples' features
         if silhouette.empty:
             return
         g = int(np.ceil(4 * blur_px)) + 1  # the blur kernel's reach (OpenCV: 4σ): the crop grows by it
@@ -326,26 +345,15 @@ class ColourMatch:
         img = img.astype(np.float32) / 255.0 if img.dtype == np.uint8 else img.astype(np.float32)
         img = cv2.GaussianBlur(img, (0, 0), blur_px) if blur_px > 0 else img
         dv, du = silhouette.v0 - v0, silhouette.u0 - u0
-        self.image = self.features(img[dv : dv + ch, du : du + cw]).astype(np.float32)  # (h', w', C) the crop
+        self.image = features(img[dv : dv + ch, du : du + cw]).astype(np.float32)  # (h', w', C) the crop
 
-    def correlation(
-        self,
-        samples: np.ndarray,
-        normals: np.ndarray,
-        colours: np.ndarray,
-        poses: np.ndarray,
-        projected: tuple | None = None,
-    ) -> np.ndarray:
-        """Per pose (H, 4, 4): the colour correlation in [−1, 1] of the samples (S, 3) with unit normals
-        (S, 3) and colours (S, 3) in [0, 1] (model frame) that land well inside the mask; 0 with too few.
-        ``projected``: the silhouette's :meth:`Silhouette.project` of the same samples and poses, if known."""
+    def correlation(self, poses: np.ndarray) -> np.ndarray:
+        """Per pose (H, 4, 4): the colour correlation in [−1, 1] of the samples that land well inside the
+        mask; 0 with too few."""
         sil = self.silhouette
         if sil.empty:
             return np.zeros(len(poses))
-        projected = projected if projected is not None else sil.project(samples, normals, poses)
-        _, seen, off, (cu, cv) = projected  # (H, S) …
+        _, seen, off, (cu, cv) = sil.project(self.samples, self.normals, poses)  # (H, S) …
         on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
         image = self.image[cv, cu]  # (H, S, C): on the mask, the crop pixel is exact
-        if self._model is None or self._model[0] is not colours:  # the model's features once per colours
-            self._model = (colours, self.features(colours))
-        return colour_correlation(self._model[1], image, on.astype(np.float64), self.std_floor)
+        return colour_correlation(self.model, image, on.astype(np.float64), self.std_floor)
