@@ -87,6 +87,32 @@ def test_correlation_ignores_gain_and_offset_per_channel():
     )  # no point counts: no evidence
 
 
+def test_the_gathered_correlation_is_the_masked_one():
+    """ColourMatch gathers the samples on the mask (Silhouette.on_mask) instead of masking the poses × samples
+    grid: the same correlation as projecting every sample (Silhouette.project) and weighing those seen on
+    the mask's inner pixels, for poses near and far from the truth (break it: a sign in the facing test)."""
+    from posereg.geometry.colour import chromaticity
+    from posereg.geometry.surface import surface_cloud
+    from posereg.methods.verify import ColourMatch, Silhouette
+
+    model = _painted(_box(), _halves)
+    T = _pose(axis_angle(np.array([1.0, 0.3, 0.2]), 0.6))
+    depth, mask, rgb = _render(model, T)
+    sil = Silhouette(View(depth, mask, K, rgb), 20.0, 5.0)
+    cloud = surface_cloud(model, 2.0, 4000, 0)
+    pts, nrm = np.asarray(cloud.points), np.asarray(cloud.normals)
+    cols = colours_at(model.vertices, model.faces, model.colour, pts)
+    match = ColourMatch(sil, rgb, pts, nrm, cols, 1.5, 1.0, 0.1)
+    rng = np.random.default_rng(0)
+    poses = np.stack([T] + [T @ _pose(axis_angle(rng.normal(size=3), a), 0.0) for a in (0.2, 1.0, 2.5, 3.1)])
+    poses[1:, :3, 3] = T[:3, 3] + rng.normal(0, 5, (4, 3))
+    _, seen, off, (cu, cv) = sil.project(pts, nrm, poses)
+    on = seen & (off == 0) & (sil.inset()[cv, cu] > 1.0)
+    dense = colour_correlation(chromaticity(cols), match.image[cv, cu], on.astype(float), 0.1)
+    np.testing.assert_allclose(match.correlation(poses), dense, atol=1e-9)
+    assert dense[0] > 0.9 and on.sum(1).min() >= 20  # the truth matches; every pose was compared
+
+
 def test_one_colour_model_gives_no_evidence():
     rng = np.random.default_rng(1)
     flat = np.full((300, 3), 0.6) + rng.normal(0, 0.002, (300, 3))  # a one-colour object, scan noise

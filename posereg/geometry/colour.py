@@ -178,15 +178,33 @@ def colour_correlation(
     True
     """
     w = np.asarray(weights, np.float64)  # (H, S)
-    n = w.sum(1)  # (H,)
-    ns = np.maximum(n, 1e-12)[:, None]  # (H, 1)
-    mu_m = w @ model / ns  # (H, 3)
-    mu_i = np.einsum("hs,hsc->hc", w, image) / ns  # (H, 3)
-    dm = model[None] - mu_m[:, None]  # (H, S, 3)
-    di = image - mu_i[:, None]  # (H, S, 3)
-    cov = np.einsum("hs,hsc->hc", w, dm * di) / ns  # (H, 3)
-    var_m = np.einsum("hs,hsc->hc", w, dm * dm) / ns
-    var_i = np.einsum("hs,hsc->hc", w, di * di) / ns
-    std_m = np.sqrt(var_m)
-    r = cov / (np.maximum(std_m, std_floor) * np.sqrt(var_i) + 1e-12)  # (H, 3)
+    h, s = np.nonzero(w)  # (Q,) each, h ascending
+    return pooled_correlation(np.asarray(model)[s], np.asarray(image)[h, s], h, len(w), w[h, s], std_floor)
+
+
+def pooled_correlation(
+    model: np.ndarray,
+    image: np.ndarray,
+    pose: np.ndarray,
+    n_poses: int,
+    weights: np.ndarray | None = None,
+    std_floor: float = 0.1,
+) -> np.ndarray:
+    """:func:`colour_correlation` of Q (model, image) colour pairs (Q, C) each, pooled per pose: ``pose``
+    (Q,) ascending indices in [0, n_poses) → (n_poses,). Why: only the samples that land on the mask are
+    compared, a fraction of the poses × samples grid, so they are gathered once instead of masked."""
+    m, i = np.asarray(model, np.float64), np.asarray(image, np.float64)  # (Q, C)
+    w = np.ones(len(m)) if weights is None else np.asarray(weights, np.float64)  # (Q,)
+    C = m.shape[1]
+    terms = np.concatenate([w[:, None], w[:, None] * np.concatenate([m, i, m * m, i * i, m * i], 1)], 1)
+    first = np.searchsorted(pose, np.arange(n_poses + 1))  # (n_poses + 1,) each pose's first pair
+    has = first[1:] > first[:-1]  # (n_poses,) a pose with any pair
+    per = np.zeros((n_poses, 1 + 5 * C))  # weighted sums per pose
+    if has.any():
+        per[has] = np.add.reduceat(terms, first[:-1][has], axis=0)  # the non-empty runs, in order
+    n = per[:, 0]
+    mu_m, mu_i, mm, ii, mi = np.split(per[:, 1:] / np.maximum(n, 1e-12)[:, None], 5, axis=1)  # (n_poses, C)
+    std_m = np.sqrt(np.maximum(mm - mu_m**2, 0.0))
+    std_i = np.sqrt(np.maximum(ii - mu_i**2, 0.0))
+    r = (mi - mu_m * mu_i) / (np.maximum(std_m, std_floor) * std_i + 1e-12)  # (n_poses, C)
     return np.where(n >= MIN_COLOUR_POINTS, np.clip(r, -1.0, 1.0).mean(1), 0.0)

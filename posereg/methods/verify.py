@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from posereg.geometry.colour import chromaticity, colour_correlation, log_luminance
+from posereg.geometry.colour import chromaticity, log_luminance, pooled_correlation
 from posereg.geometry.surface import SurfaceDistance, SurfaceGrid
 from posereg.geometry.transforms import rotvec_to_matrix
 from posereg.methods.base import View
@@ -190,6 +190,29 @@ class Silhouette:
         n = on.sum(1)
         return np.where(n > 0, (ahead * on).sum(1) / np.maximum(n, 1), 0.0)
 
+    def on_mask(
+        self, samples: np.ndarray, normals: np.ndarray, poses: np.ndarray, inset_px: float
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The visible samples (S, 3) with unit normals (S, 3) of each pose (H, 4, 4) that land on the mask
+        more than ``inset_px`` (≥ 0) inside its border, as (pose, sample, crop column, crop row) (Q,) each,
+        poses ascending: what :meth:`project` marks seen there, gathered instead of masked (its (H, S)
+        grid is mostly off the mask or facing away)."""
+        R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
+        centre = -np.einsum("hji,hj->hi", R, t)  # (H, 3) the camera centre in the model frame
+        facing = (normals * samples).sum(1)[None] < centre @ normals.T  # (H, S): n·(s − c) < 0
+        h, s = np.nonzero(facing)  # (P,) each, h ascending
+        q = (samples[None] @ R.transpose(0, 2, 1) + t[:, None])[h, s]  # (P, 3) camera frame
+        z = np.maximum(q[:, 2], 1e-6)
+        u = np.rint(self.K[0, 0] * q[:, 0] / z + self.K[0, 2]).astype(np.int64)  # (P,) px
+        v = np.rint(self.K[1, 1] * q[:, 1] / z + self.K[1, 2]).astype(np.int64)
+        cu, cv = u - self.u0, v - self.v0
+        ch, cw = self.off.shape
+        keep = (q[:, 2] > 0) & (cu >= 0) & (cu < cw) & (cv >= 0) & (cv < ch)  # in the crop, so in the image
+        h, s, q, u, v, cu, cv = h[keep], s[keep], q[keep], u[keep], v[keep], cu[keep], cv[keep]
+        d = self.depth[v, u]  # (P',) observed depth
+        keep = ((d <= 0) | (q[:, 2] <= d + self.tau)) & (self.inset()[cv, cu] > max(inset_px, 0.0))
+        return h[keep], s[keep], cu[keep], cv[keep]
+
     def inset(self) -> np.ndarray:
         """(h', w') px from each crop pixel on the mask to the mask's border (0 off the mask), once."""
         if self._inset is None:
@@ -305,7 +328,7 @@ class ColourMatch:
     visible and lands on the mask at least ``inset_px`` inside its border (colour and depth edges disagree
     by a pixel or two) is compared with the image, blurred by ``blur_px`` (a pose a few pixels off still
     matches its print), in :func:`~posereg.geometry.colour.chromaticity` (shading and exposure divide out)
-    by :func:`~posereg.geometry.colour.colour_correlation` (a gain and offset per channel, the white
+    by :func:`~posereg.geometry.colour.pooled_correlation` (a gain and offset per channel, the white
     balance, cancel); a channel the model's visible part varies less in than ``std_floor`` weighs less;
     ``luminance``: log luminance instead (an achromatic print). EXPERIMENTS 18, 21, 22.
 
@@ -353,7 +376,6 @@ class ColourMatch:
         sil = self.silhouette
         if sil.empty:
             return np.zeros(len(poses))
-        _, seen, off, (cu, cv) = sil.project(self.samples, self.normals, poses)  # (H, S) …
-        on = seen & (off == 0) & (sil.inset()[cv, cu] > self.inset_px)  # (H, S) on the mask, inside it
-        image = self.image[cv, cu]  # (H, S, C): on the mask, the crop pixel is exact
-        return colour_correlation(self.model, image, on.astype(np.float64), self.std_floor)
+        h, s, cu, cv = sil.on_mask(self.samples, self.normals, poses, self.inset_px)  # (Q,) each
+        image = self.image[cv, cu]  # (Q, C): on the mask, the crop pixel is exact
+        return pooled_correlation(self.model[s], image, h, len(poses), None, self.std_floor)
