@@ -194,9 +194,15 @@ def pooled_correlation(
     (Q,) ascending indices in [0, n_poses) → (n_poses,). Why: only the samples that land on the mask are
     compared, a fraction of the poses × samples grid, so they are gathered once instead of masked."""
     m, i = np.asarray(model, np.float64), np.asarray(image, np.float64)  # (Q, C)
-    w = np.ones(len(m)) if weights is None else np.asarray(weights, np.float64)  # (Q,)
     C = m.shape[1]
-    terms = np.concatenate([w[:, None], w[:, None] * np.concatenate([m, i, m * m, i * i, m * i], 1)], 1)
+    terms = np.empty((len(m), 1 + 5 * C))  # (Q, 1 + 5C): 1, m, i, m², i², m·i, each weighted
+    terms[:, 0] = 1.0
+    terms[:, 1 : 1 + C], terms[:, 1 + C : 1 + 2 * C] = m, i
+    np.multiply(m, m, out=terms[:, 1 + 2 * C : 1 + 3 * C])
+    np.multiply(i, i, out=terms[:, 1 + 3 * C : 1 + 4 * C])
+    np.multiply(m, i, out=terms[:, 1 + 4 * C :])
+    if weights is not None:
+        terms *= np.asarray(weights, np.float64)[:, None]
     first = np.searchsorted(pose, np.arange(n_poses + 1))  # (n_poses + 1,) each pose's first pair
     has = first[1:] > first[:-1]  # (n_poses,) a pose with any pair
     per = np.zeros((n_poses, 1 + 5 * C))  # weighted sums per pose

@@ -160,7 +160,7 @@ class Verified(RegistrationMethod):
         costs = cost(points, refined)  # (K,)
         T = refined[int(np.argmin(costs))]
         if colour is not None:  # depth cannot place a turn about a continuous axis: the print does
-            T = self._sweep_axes(model, T, points, cost)
+            T = self._sweep_axes(model, T, points, rank_pts, cost)
         if pull is None:  # with the view, a depth-only polish would pull the pose off the mask again
             polish = (cfg.polish_distance_mm,)
             T, _ = run_icp(scene, surface, T, polish, self.no_view_icp, cfg.polish_iterations)
@@ -325,19 +325,19 @@ class Verified(RegistrationMethod):
         return self._model_turns[key]
 
     def _sweep_axes(
-        self, model: ObjectModel, T: np.ndarray, points: np.ndarray, cost: Callable
+        self, model: ObjectModel, T: np.ndarray, points: np.ndarray, rank_pts: np.ndarray, cost: Callable
     ) -> np.ndarray:
         """The pose ``T`` turned about each continuous axis of the model, whichever ranks best: first every
-        ``colour_axis_step_deg`` step about it (the print may sit anywhere around a can), then ± each of
-        the config's sweep steps in turn (the turns leave the depth fit as it is; the colour moves)."""
+        ``colour_axis_step_deg`` step about it, ranked on the ranking's scene points ``rank_pts`` (the print
+        may sit anywhere around a can), then ± each of the config's sweep steps in turn on every scene point
+        ``points`` (the turns leave the depth fit as it is; the colour moves)."""
         cfg = self.config
         at = None  # the cost of T as it is, kept while T stays
         for row in self._turns(model)[1]:
             steps = np.radians(np.arange(0.0, 360.0 - 1e-9, cfg.colour_axis_step_deg))  # (n,) T first
             turned = np.stack([T @ about(row[:3], row[3:], d) for d in steps])  # (n, 4, 4)
-            costs = cost(points, turned)  # (n,)
-            best = int(np.argmin(costs))  # ties: the pose as it was
-            T, at = turned[best], costs[best : best + 1]
+            best = int(np.argmin(cost(rank_pts, turned)))  # ties: the pose as it was
+            T, at = (T, at) if best == 0 else (turned[best], None)
             for step in cfg.colour_sweep_deg:
                 rad = np.radians(step)
                 turned = np.stack([T @ about(row[:3], row[3:], d) for d in (rad, -rad)])  # (2, 4, 4)

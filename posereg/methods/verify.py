@@ -145,6 +145,7 @@ class Silhouette:
         self.tau, self.radius = float(tau_mm), float(radius_px)
         self._nearest: np.ndarray | None = None  # (h', w', 2) nearest mask pixel of each crop pixel, lazily
         self._inset: np.ndarray | None = None  # (h', w') px from each mask pixel to the mask's border, lazily
+        self._flat: tuple[np.ndarray, np.ndarray] | None = None  # the crop's depth and inset, flat, lazily
         vs, us = np.nonzero(mask)
         self.empty = len(us) == 0
         if self.empty:
@@ -200,18 +201,28 @@ class Silhouette:
         R, t = poses[:, :3, :3], poses[:, :3, 3]  # (H, 3, 3), (H, 3)
         centre = -np.einsum("hji,hj->hi", R, t)  # (H, 3) the camera centre in the model frame
         facing = (normals * samples).sum(1)[None] < centre @ normals.T  # (H, S): n·(s − c) < 0
-        h, s = np.nonzero(facing)  # (P,) each, h ascending
-        q = (samples[None] @ R.transpose(0, 2, 1) + t[:, None])[h, s]  # (P, 3) camera frame
+        pair = np.flatnonzero(facing)  # (P,) flat (pose, sample) indices, poses ascending
+        q = (samples[None] @ R.transpose(0, 2, 1) + t[:, None]).reshape(-1, 3)[pair]  # (P, 3) camera frame
         z = np.maximum(q[:, 2], 1e-6)
-        u = np.rint(self.K[0, 0] * q[:, 0] / z + self.K[0, 2]).astype(np.int64)  # (P,) px
-        v = np.rint(self.K[1, 1] * q[:, 1] / z + self.K[1, 2]).astype(np.int64)
-        cu, cv = u - self.u0, v - self.v0
         ch, cw = self.off.shape
+        cu = np.rint(self.K[0, 0] * q[:, 0] / z + (self.K[0, 2] - self.u0)).astype(np.int64)  # (P,) crop px
+        cv = np.rint(self.K[1, 1] * q[:, 1] / z + (self.K[1, 2] - self.v0)).astype(np.int64)
         keep = (q[:, 2] > 0) & (cu >= 0) & (cu < cw) & (cv >= 0) & (cv < ch)  # in the crop, so in the image
-        h, s, q, u, v, cu, cv = h[keep], s[keep], q[keep], u[keep], v[keep], cu[keep], cv[keep]
-        d = self.depth[v, u]  # (P',) observed depth
-        keep = ((d <= 0) | (q[:, 2] <= d + self.tau)) & (self.inset()[cv, cu] > max(inset_px, 0.0))
-        return h[keep], s[keep], cu[keep], cv[keep]
+        pair, z, cu, cv = pair[keep], z[keep], cu[keep], cv[keep]
+        depth, inset = self._crop_depth_inset()
+        px = cv * cw + cu  # (P',) flat crop pixel
+        d = depth[px]  # observed depth
+        keep = ((d <= 0) | (z <= d + self.tau)) & (inset[px] > max(inset_px, 0.0))
+        pair = pair[keep]
+        return pair // len(samples), pair % len(samples), cu[keep], cv[keep]
+
+    def _crop_depth_inset(self) -> tuple[np.ndarray, np.ndarray]:
+        """The observed depth and :meth:`inset` over the crop, flat (h'·w',) each, once."""
+        if self._flat is None:
+            ch, cw = self.off.shape
+            depth = self.depth[self.v0 : self.v0 + ch, self.u0 : self.u0 + cw]
+            self._flat = (np.ascontiguousarray(depth).ravel(), self.inset().ravel())
+        return self._flat
 
     def inset(self) -> np.ndarray:
         """(h', w') px from each crop pixel on the mask to the mask's border (0 off the mask), once."""
