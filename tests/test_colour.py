@@ -275,6 +275,29 @@ def test_no_model_colour_leaves_the_depth_path_as_it_was():
     np.testing.assert_array_equal(with_rgb, without)
 
 
+@pytest.mark.parametrize("colour", [True, False])
+def test_the_turn_about_the_axis_is_fixed_only_for_the_print(colour, monkeypatch):
+    """A can's alignment steps leave its turn about the axis alone only when the colour term runs; without it
+    every step is the depth-only one (break it: the axis fixed whenever one is found)."""
+    import posereg.methods.refine as refine
+
+    seen: list = []
+    real = refine.align_batch
+
+    def spy(*a, fixed_axes=None, **k):
+        seen.append(fixed_axes)
+        return real(*a, fixed_axes=fixed_axes, **k)
+
+    monkeypatch.setattr(refine, "align_batch", spy)
+    model = _striped_can()
+    T = _pose(axis_angle(np.array([1.0, 0.0, 0.0]), 1.2), z=550.0)
+    depth, mask, rgb = _render(model, T)
+    _register(model, depth, mask, rgb, T, colour)
+    assert seen and all((f is not None) == colour for f in seen)
+    if colour:  # the can's own axis, found in the mesh: z
+        assert all(np.abs(np.abs(f[0]) - [0.0, 0.0, 1.0]).max() < 0.05 for f in seen)
+
+
 def test_view_refuses_a_colour_image_of_another_size():
     from posereg.errors import PoseregError
 
