@@ -343,9 +343,8 @@ class ColourMatch:
     balance, cancel); a channel the model's visible part varies less in than ``std_floor`` weighs less;
     ``luminance``: log luminance instead (an achromatic print). EXPERIMENTS 18, 21, 22.
 
-    Example:
-        >>> match = ColourMatch(silhouette, rgb, points, normals, colours, 1.5, 1.0, 0.1)
-        >>> r = match.correlation(poses)  # (H,) in [−1, 1], higher where the print lines up
+    ``ColourMatch(silhouette, rgb, points, normals, colours, 1.5, 1.0, 0.1).correlation(poses)`` → (H,) in
+    [−1, 1], higher where the print lines up (Verified builds it once per instance and ranks with it).
     """
 
     def __init__(
